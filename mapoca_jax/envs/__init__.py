@@ -1,0 +1,10 @@
+"""Pure-functional multi-agent environments on padded agent slots.
+
+``make(name, **overrides)`` builds one; ``names()`` lists them. See
+:mod:`mapoca_jax.envs.core` for the API every environment follows.
+"""
+
+from mapoca_jax.envs import dungeon_escape  # noqa: F401  (registers its tasks)
+from mapoca_jax.envs.core import Env, TimeStep, Transition, default_params, make, names, register
+
+__all__ = ["Env", "TimeStep", "Transition", "default_params", "make", "names", "register"]

@@ -1,0 +1,234 @@
+"""The environment API shared by every task: padded agent slots, masks, auto-reset.
+
+Every environment is pure-functional and array-first. An environment has a fixed
+number of agent slots ``A`` (``env.num_agents``); which slots hold a live agent at
+a given moment is the boolean mask ``active [A]``. Agents may leave a slot (die,
+exit) or appear in one (spawn) at any step. An inactive slot has an all-zero
+observation, an all-false action mask, zero individual reward, and its action is
+ignored by the world.
+
+    state, ts = env.reset(key)
+    state, ts = env.step(key, state, actions)      # actions: int32 [A]
+
+``step`` auto-resets: when an episode ends (``ts.terminated | ts.truncated``) the
+returned state and ``ts.obs`` / ``ts.active`` / ``ts.action_mask`` already belong
+to a fresh episode, while ``ts.final_obs`` / ``ts.final_active`` hold the true last
+observation of the episode that ended, so a learner can bootstrap a truncated
+episode from it. When no episode ends, ``final_obs`` equals ``obs``.
+
+A task subclasses :class:`Env` and writes three functions of its own state:
+``_reset(key) -> state``, ``_transition(key, state, actions) -> Transition`` and
+``_observe(state) -> (obs, active, action_mask)``. Its parameters are a frozen
+dataclass validated by :func:`make`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable, ClassVar
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class TimeStep:
+    """What one call of ``reset`` or ``step`` returns beside the state.
+
+    Shapes for ``A`` slots, observation size ``D`` and ``U`` actions:
+    obs ``[A, D] f32``, active ``[A] bool``, action_mask ``[A, U] bool``,
+    reward ``[A] f32`` (individual rewards of the agents that acted),
+    group_reward ``[] f32``, terminated ``[] bool``, truncated ``[] bool``,
+    final_obs ``[A, D] f32`` and final_active ``[A] bool`` (the episode's true last
+    observation when it ended at this step, else equal to obs/active) and
+    info, a dict of scalar arrays (e.g. ``success``).
+    """
+
+    obs: jax.Array
+    active: jax.Array
+    action_mask: jax.Array
+    reward: jax.Array
+    group_reward: jax.Array
+    terminated: jax.Array
+    truncated: jax.Array
+    final_obs: jax.Array
+    final_active: jax.Array
+    info: dict[str, jax.Array]
+
+    @property
+    def done(self) -> jax.Array:
+        """True where an episode ended at this step (either way)."""
+        return self.terminated | self.truncated
+
+
+@struct.dataclass
+class Transition:
+    """What a task's ``_transition`` reports about one step of its world."""
+
+    state: Any
+    reward: jax.Array  # [A], zero in slots that did not act
+    group_reward: jax.Array  # []
+    terminated: jax.Array  # [] bool: the episode reached a terminal state
+    truncated: jax.Array  # [] bool: a task-specific cap (the time limit is added by Env)
+    info: dict[str, jax.Array]
+
+
+class Env:
+    """Base class of every task (the only level of inheritance in the package).
+
+    Subclasses set ``params`` (a frozen dataclass with at least ``max_steps``),
+    ``num_agents``, ``obs_dim`` and ``num_actions``, keep the episode's step count
+    in ``state.time``, and implement ``_reset``, ``_transition`` and ``_observe``.
+    ``info_keys`` names the scalar entries of ``info`` (always present, also at
+    reset, so that every TimeStep has the same structure).
+    """
+
+    name: ClassVar[str] = "env"
+    info_keys: ClassVar[tuple[str, ...]] = ("success",)
+
+    def __init__(self, params: Any):
+        self.params = params
+
+    # -- to be written by each task -------------------------------------------------
+    num_agents: int
+    obs_dim: int
+    num_actions: int
+
+    def _reset(self, key: jax.Array) -> Any:
+        raise NotImplementedError
+
+    def _transition(self, key: jax.Array, state: Any, actions: jax.Array) -> Transition:
+        raise NotImplementedError
+
+    def _observe(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+        raise NotImplementedError
+
+    # -- the public, pure API ---------------------------------------------------------
+    @property
+    def max_steps(self) -> int:
+        return int(self.params.max_steps)
+
+    def reset(self, key: jax.Array) -> tuple[Any, TimeStep]:
+        """Start an episode: ``(state, ts)`` with zero rewards and no episode end."""
+        state = self._reset(key)
+        obs, active, mask = self._observe_masked(state)
+        A = self.num_agents
+        ts = TimeStep(
+            obs=obs,
+            active=active,
+            action_mask=mask,
+            reward=jnp.zeros((A,), jnp.float32),
+            group_reward=jnp.zeros((), jnp.float32),
+            terminated=jnp.zeros((), bool),
+            truncated=jnp.zeros((), bool),
+            final_obs=obs,
+            final_active=active,
+            info={k: jnp.zeros((), jnp.float32) for k in self.info_keys},
+        )
+        return state, ts
+
+    def step(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
+        """Advance one step; auto-resets when the episode ends (see module doc)."""
+        key_step, key_reset = jax.random.split(key)
+        actions = jnp.asarray(actions, jnp.int32)
+        tr = self._transition(key_step, state, actions)
+        terminated = jnp.asarray(tr.terminated, bool)
+        truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= self.max_steps)) & ~terminated
+        done = terminated | truncated
+        final_obs, final_active, final_mask = self._observe_masked(tr.state)
+
+        fresh = self._reset(key_reset)
+        fresh_obs, fresh_active, fresh_mask = self._observe_masked(fresh)
+        next_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, tr.state)
+        ts = TimeStep(
+            obs=jnp.where(done, fresh_obs, final_obs),
+            active=jnp.where(done, fresh_active, final_active),
+            action_mask=jnp.where(done, fresh_mask, final_mask),
+            reward=jnp.asarray(tr.reward, jnp.float32),
+            group_reward=jnp.asarray(tr.group_reward, jnp.float32),
+            terminated=terminated,
+            truncated=truncated,
+            final_obs=final_obs,
+            final_active=final_active,
+            info={k: jnp.asarray(tr.info[k], jnp.float32) for k in self.info_keys},
+        )
+        return next_state, ts
+
+    def observe(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """``(obs [A, D], active [A], action_mask [A, U])`` of a state."""
+        return self._observe_masked(state)
+
+    def render(self, state: Any) -> np.ndarray:
+        """An RGB frame ``[H, W, 3] uint8`` of the arena (host-side, not jittable)."""
+        raise NotImplementedError(f"{self.name} has no renderer")
+
+    def _observe_masked(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
+        # Enforce the slot contract once for every task: inactive slots see zeros
+        # and may take no action.
+        obs, active, mask = self._observe(state)
+        active = jnp.asarray(active, bool)
+        obs = jnp.where(active[:, None], jnp.asarray(obs, jnp.float32), 0.0)
+        mask = jnp.asarray(mask, bool) & active[:, None]
+        return obs, active, mask
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.params})"
+
+
+# -- registry ------------------------------------------------------------------------
+_REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
+
+
+def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
+    """Add a task under ``name`` with its default (frozen dataclass) parameters."""
+    _REGISTRY[name] = (env_cls, default_params)
+
+
+def names() -> list[str]:
+    """The names :func:`make` accepts, sorted."""
+    return sorted(_REGISTRY)
+
+
+def default_params(name: str) -> Any:
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown environment {name!r}; choose one of: {', '.join(names())}")
+    return _REGISTRY[name][1]
+
+
+def make(name: str, **overrides: Any) -> Env:
+    """Build the environment ``name`` with parameters ``overrides``.
+
+    Raises ``ValueError`` naming the valid choices for an unknown environment or
+    parameter, and the rule broken for an invalid value.
+    """
+    params = default_params(name)
+    fields = {f.name for f in dataclasses.fields(params)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {', '.join(unknown)} for environment {name!r}; "
+            f"valid: {', '.join(sorted(fields))}"
+        )
+    for key, value in overrides.items():
+        expected = type(getattr(params, key))
+        if expected is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+            overrides[key] = value
+        if expected in (int, float, bool) and type(value) is not expected:
+            raise ValueError(
+                f"parameter {key!r} of environment {name!r} must be {expected.__name__}, "
+                f"got {value!r}"
+            )
+    params = dataclasses.replace(params, **overrides)
+    check = getattr(params, "validate", None)
+    if check is not None:
+        check()
+    return _REGISTRY[name][0](params)
+
+
+def require(condition: bool, message: str) -> None:
+    """Raise ``ValueError(message)`` unless ``condition`` (for parameter checks)."""
+    if not condition:
+        raise ValueError(message)

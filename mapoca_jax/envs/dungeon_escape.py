@@ -1,0 +1,298 @@
+"""Dungeon Escape: agents must sacrifice one of themselves to get the key out.
+
+A JAX-native, grid version of the ML-Agents example (Cohen et al. 2022, Fig. 3d)
+that keeps what makes it a test of posthumous credit assignment: the key appears
+only when an agent dies killing the dragon, and the +1 is earned later by a
+teammate who carries the key through the door.
+
+Arena
+    A ``size x size`` grid (default 7), walls all round. The door is fixed on the
+    middle of the left wall ``(0, size // 2)``, the portal on the middle of the right
+    wall ``(size - 1, size // 2)``. Agents spawn at random cells of the two
+    left-most columns; the key-carrying dragon spawns at a random cell of the two
+    middle columns. Cells may hold several agents at once.
+
+Rules, in the order applied within one step
+    1. Every live agent moves one cell (no-op, up, down, left, right; clipped at the
+       walls).
+    2. Contact: an agent on a dragon's cell dies. The key-carrying dragon (dragon 0)
+       dies when touched and turns into the key where it stood (the sacrifice).
+       Chaser dragons (hard variant) survive contact.
+    3. A live agent on the key's cell picks it up (the lowest slot if several).
+       A live agent with the key on the door cell: group reward +1, the episode
+       ends (``success = 1``). A live agent on the portal cell dies.
+    4. Each live dragon moves one cell with probability equal to its speed: the
+       key carrier towards the portal, chasers towards the nearest live agent
+       (Manhattan), along the axis of larger distance. Contact is checked again.
+    5. The episode terminates with 0 when the key-carrying dragon stands on the
+       portal, when every agent is dead, or when the key holder has died.
+    6. Otherwise it is truncated after ``max_steps`` steps.
+    The dragon's speed is drawn per episode from ``U(dragon_speed_min,
+    dragon_speed_max)`` (the original draws its walk speed from U(1, 7)).
+
+Variants
+    ``dungeon_escape``: 3 agents, 1 dragon, speed ``U(0.2, 0.6)``.
+    ``dungeon_escape_hard``: the paper's hard version, 5 agents and 3 dragons of
+    fixed speed 0.4 (the paper's 3 on the U(1, 7) scale); dragon 0 carries the key
+    to the portal, dragons 1 and 2 chase the nearest live agent; any dragon
+    contact kills the agent; arena 9 x 9.
+
+Observation of agent ``i`` (all egocentric; ``R = view_radius``; an entity is
+visible when its Chebyshev distance is at most ``R``; invisible entries are 0)
+    ====================  =====  ==============================================
+    wall distances        4      (x, size-1-x, y, size-1-y) / (size-1)
+    has key               1      1 when this agent carries the key
+    per dragon d          3 x D  (dx / R, dy / R, visible)
+    key on the ground     3      (dx / R, dy / R, visible)
+    door                  3      (dx / R, dy / R, visible)
+    portal                3      (dx / R, dy / R, visible)
+    per other agent       4 x    (dx / R, dy / R, visible, has key), slots
+                          (A-1)  i+1, i+2, ... (mod A)
+    ====================  =====  ==============================================
+    ``obs_dim = 18 + 3 D + 4 (A - 1)``: 25 for the default, 39 for the hard one.
+
+Actions: 5 (no-op, up, down, left, right); dead agents' actions are ignored. The
+original's 7 actions include rotations, which a grid without headings does not need.
+
+Parameters (``envs.make("dungeon_escape", **overrides)``)
+    num_agents (3), num_chasers (0), size (7), view_radius (4),
+    dragon_speed_min (0.2), dragon_speed_max (0.6), max_steps (50; the original's
+    3000 decisions in a far larger room).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from mapoca_jax.envs import core
+
+# no-op, up, down, left, right as (dx, dy); y grows upwards.
+MOVES = jnp.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], jnp.int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class DungeonParams:
+    num_agents: int = 3
+    num_chasers: int = 0
+    size: int = 7
+    view_radius: int = 4
+    dragon_speed_min: float = 0.2
+    dragon_speed_max: float = 0.6
+    max_steps: int = 50
+
+    def validate(self) -> None:
+        core.require(self.num_agents >= 2, f"num_agents must be >= 2, got {self.num_agents}")
+        core.require(self.num_chasers >= 0, f"num_chasers must be >= 0, got {self.num_chasers}")
+        core.require(self.size >= 5, f"size must be >= 5, got {self.size}")
+        core.require(self.view_radius >= 1, f"view_radius must be >= 1, got {self.view_radius}")
+        core.require(
+            0.0 < self.dragon_speed_min <= self.dragon_speed_max <= 1.0,
+            "dragon speeds must satisfy 0 < dragon_speed_min <= dragon_speed_max <= 1, "
+            f"got {self.dragon_speed_min}, {self.dragon_speed_max}",
+        )
+        core.require(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
+
+
+@struct.dataclass
+class DungeonState:
+    agent_pos: jax.Array  # [A, 2] int32
+    alive: jax.Array  # [A] bool
+    has_key: jax.Array  # [A] bool
+    dragon_pos: jax.Array  # [D, 2] int32, dragon 0 carries the key
+    dragon_alive: jax.Array  # [D] bool
+    dragon_speed: jax.Array  # [] f32
+    key_pos: jax.Array  # [2] int32
+    key_on_ground: jax.Array  # [] bool
+    time: jax.Array  # [] int32
+
+
+def _step_towards(pos: jax.Array, target: jax.Array) -> jax.Array:
+    """One grid step from ``pos [2]`` towards ``target [2]`` along the longer axis."""
+    diff = target - pos
+    along_x = jnp.abs(diff[0]) >= jnp.abs(diff[1])
+    step = jnp.where(along_x, jnp.array([1, 0]) * jnp.sign(diff[0]), jnp.array([0, 1]) * jnp.sign(diff[1]))
+    return pos + step.astype(jnp.int32)
+
+
+class DungeonEscape(core.Env):
+    name = "dungeon_escape"
+    info_keys = ("success", "sacrifices", "key_picked")
+
+    def __init__(self, params: DungeonParams):
+        super().__init__(params)
+        p = params
+        self.num_agents = p.num_agents
+        self.num_dragons = 1 + p.num_chasers
+        self.num_actions = 5
+        self.obs_dim = 18 + 3 * self.num_dragons + 4 * (p.num_agents - 1)
+        self.door = jnp.array([0, p.size // 2], jnp.int32)
+        self.portal = jnp.array([p.size - 1, p.size // 2], jnp.int32)
+        others = (np.arange(p.num_agents)[:, None] + np.arange(1, p.num_agents)[None, :]) % p.num_agents
+        self._others = jnp.asarray(others, jnp.int32)  # [A, A-1]
+
+    # -- reset ---------------------------------------------------------------------
+    def _reset(self, key: jax.Array) -> DungeonState:
+        p = self.params
+        A, D, S = self.num_agents, self.num_dragons, p.size
+        k_ax, k_ay, k_dx, k_dy, k_speed = jax.random.split(key, 5)
+        agent_pos = jnp.stack(
+            [jax.random.randint(k_ax, (A,), 0, 2), jax.random.randint(k_ay, (A,), 0, S)], axis=-1
+        )
+        mid = S // 2
+        dragon_pos = jnp.stack(
+            [jax.random.randint(k_dx, (D,), mid - 1, mid + 1), jax.random.randint(k_dy, (D,), 0, S)], axis=-1
+        )
+        speed = jax.random.uniform(k_speed, (), minval=p.dragon_speed_min, maxval=p.dragon_speed_max)
+        return DungeonState(
+            agent_pos=agent_pos.astype(jnp.int32),
+            alive=jnp.ones((A,), bool),
+            has_key=jnp.zeros((A,), bool),
+            dragon_pos=dragon_pos.astype(jnp.int32),
+            dragon_alive=jnp.ones((D,), bool),
+            dragon_speed=speed,
+            key_pos=jnp.zeros((2,), jnp.int32),
+            key_on_ground=jnp.zeros((), bool),
+            time=jnp.zeros((), jnp.int32),
+        )
+
+    # -- one step ------------------------------------------------------------------
+    def _contact(self, s: DungeonState) -> tuple[DungeonState, jax.Array]:
+        """Agents on a live dragon's cell die; a touched key carrier drops the key."""
+        touch = jnp.all(s.agent_pos[:, None, :] == s.dragon_pos[None, :, :], axis=-1)  # [A, D]
+        touch = touch & s.alive[:, None] & s.dragon_alive[None, :]
+        agent_dies = jnp.any(touch, axis=1)
+        carrier_killed = jnp.any(touch[:, 0])
+        s = s.replace(
+            alive=s.alive & ~agent_dies,
+            dragon_alive=s.dragon_alive.at[0].set(s.dragon_alive[0] & ~carrier_killed),
+            key_pos=jnp.where(carrier_killed, s.dragon_pos[0], s.key_pos),
+            key_on_ground=s.key_on_ground | carrier_killed,
+        )
+        return s, carrier_killed
+
+    def _transition(self, key: jax.Array, s: DungeonState, actions: jax.Array) -> core.Transition:
+        p = self.params
+        S = p.size
+        # 1. agents move
+        moves = MOVES[jnp.clip(actions, 0, 4)] * s.alive[:, None]
+        s = s.replace(agent_pos=jnp.clip(s.agent_pos + moves, 0, S - 1))
+        # 2. contact
+        s, killed_a = self._contact(s)
+        # 3. key, door, portal
+        on_key = s.alive & jnp.all(s.agent_pos == s.key_pos, axis=-1) & s.key_on_ground
+        picker = jnp.argmax(on_key)
+        picked = jnp.any(on_key)
+        s = s.replace(
+            has_key=s.has_key | (picked & (jnp.arange(self.num_agents) == picker)),
+            key_on_ground=s.key_on_ground & ~picked,
+        )
+        at_door = jnp.all(s.agent_pos == self.door, axis=-1)
+        success = jnp.any(s.alive & s.has_key & at_door)
+        at_portal = jnp.all(s.agent_pos == self.portal, axis=-1)
+        s = s.replace(alive=s.alive & ~(at_portal & ~success))
+        # 4. dragons move, then contact again
+        nearest = self._nearest_live_agent(s)  # [D, 2]
+        targets = jnp.where((jnp.arange(self.num_dragons) == 0)[:, None], self.portal, nearest)
+        stepped = jax.vmap(_step_towards)(s.dragon_pos, targets)
+        moves_now = jax.random.uniform(key, (self.num_dragons,)) < s.dragon_speed
+        moves_now = moves_now & s.dragon_alive & ~success
+        s = s.replace(dragon_pos=jnp.clip(jnp.where(moves_now[:, None], stepped, s.dragon_pos), 0, S - 1))
+        s, killed_b = self._contact(s)
+        # 5. failure
+        escaped = s.dragon_alive[0] & jnp.all(s.dragon_pos[0] == self.portal)
+        holder_dead = jnp.any(s.has_key & ~s.alive)
+        fail = ~success & (escaped | ~jnp.any(s.alive) | holder_dead)
+        s = s.replace(time=s.time + 1)
+        info = {
+            "success": success.astype(jnp.float32),
+            "sacrifices": (killed_a | killed_b).astype(jnp.float32),
+            "key_picked": picked.astype(jnp.float32),
+        }
+        return core.Transition(
+            state=s,
+            reward=jnp.zeros((self.num_agents,), jnp.float32),
+            group_reward=success.astype(jnp.float32),
+            terminated=success | fail,
+            truncated=jnp.zeros((), bool),
+            info=info,
+        )
+
+    def _nearest_live_agent(self, s: DungeonState) -> jax.Array:
+        dist = jnp.abs(s.dragon_pos[:, None, :] - s.agent_pos[None, :, :]).sum(-1)  # [D, A]
+        dist = jnp.where(s.alive[None, :], dist, 10 * self.params.size)
+        return s.agent_pos[jnp.argmin(dist, axis=1)]
+
+    # -- observation ---------------------------------------------------------------
+    def _observe(self, s: DungeonState) -> tuple[jax.Array, jax.Array, jax.Array]:
+        p = self.params
+        R = float(p.view_radius)
+        pos = s.agent_pos  # [A, 2]
+
+        def seen(targets: jax.Array, present: jax.Array) -> jax.Array:
+            """Features of ``targets [A, K, 2]`` (present ``[A, K]``) -> ``[A, K, 3]``."""
+            offset = targets - pos[:, None, :]
+            visible = present & (jnp.max(jnp.abs(offset), axis=-1) <= p.view_radius)
+            return jnp.concatenate([offset / R, jnp.ones_like(offset[..., :1])], -1) * visible[..., None]
+
+        A = self.num_agents
+        walls = jnp.concatenate([pos, (p.size - 1) - pos], axis=-1)[:, jnp.array([0, 2, 1, 3])] / (p.size - 1)
+        dragons = seen(jnp.broadcast_to(s.dragon_pos, (A,) + s.dragon_pos.shape), jnp.broadcast_to(s.dragon_alive, (A, self.num_dragons)))
+        key = seen(jnp.broadcast_to(s.key_pos, (A, 1, 2)), jnp.broadcast_to(s.key_on_ground, (A, 1)))
+        door = seen(jnp.broadcast_to(self.door, (A, 1, 2)), jnp.ones((A, 1), bool))
+        portal = seen(jnp.broadcast_to(self.portal, (A, 1, 2)), jnp.ones((A, 1), bool))
+        mates = seen(pos[self._others], s.alive[self._others])  # [A, A-1, 3]
+        mates_key = s.has_key[self._others][..., None] * mates[..., 2:3]
+        obs = jnp.concatenate(
+            [
+                walls,
+                s.has_key[:, None].astype(jnp.float32),
+                dragons.reshape(A, -1),
+                key.reshape(A, -1),
+                door.reshape(A, -1),
+                portal.reshape(A, -1),
+                jnp.concatenate([mates, mates_key], -1).reshape(A, -1),
+            ],
+            axis=-1,
+        )
+        action_mask = jnp.ones((A, self.num_actions), bool)
+        return obs, s.alive, action_mask
+
+    # -- rendering -----------------------------------------------------------------
+    def render(self, state: DungeonState, cell: int = 32) -> np.ndarray:
+        """RGB frame: door green, portal purple, key yellow, key dragon red,
+        chasers orange, agents blue (light blue: holding the key)."""
+        s = jax.device_get(state)
+        S = self.params.size
+        img = np.full((S, S, 3), 235, np.uint8)
+
+        def paint(xy, color):
+            x, y = int(xy[0]), int(xy[1])
+            img[S - 1 - y, x] = color
+
+        paint(np.asarray(self.door), (40, 170, 60))
+        paint(np.asarray(self.portal), (150, 60, 200))
+        if bool(s.key_on_ground):
+            paint(s.key_pos, (240, 210, 0))
+        for d in range(self.num_dragons):
+            if bool(s.dragon_alive[d]):
+                paint(s.dragon_pos[d], (210, 30, 30) if d == 0 else (240, 130, 20))
+        for i in range(self.num_agents):
+            if bool(s.alive[i]):
+                paint(s.agent_pos[i], (120, 190, 255) if bool(s.has_key[i]) else (30, 80, 220))
+        img = np.kron(img, np.ones((cell, cell, 1), np.uint8))
+        img[::cell, :] = 200
+        img[:, ::cell] = 200
+        return img
+
+
+core.register("dungeon_escape", DungeonEscape, DungeonParams())
+core.register(
+    "dungeon_escape_hard",
+    DungeonEscape,
+    DungeonParams(num_agents=5, num_chasers=2, size=9, view_radius=4, dragon_speed_min=0.4, dragon_speed_max=0.4, max_steps=80),
+)
