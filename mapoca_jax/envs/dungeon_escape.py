@@ -49,7 +49,7 @@ visible when its Chebyshev distance is at most ``R``; invisible entries are 0)
     per other agent       4 x    (dx / R, dy / R, visible, has key), slots
                           (A-1)  i+1, i+2, ... (mod A)
     ====================  =====  ==============================================
-    ``obs_dim = 18 + 3 D + 4 (A - 1)``: 25 for the default, 39 for the hard one.
+    ``obs_dim = 14 + 3 D + 4 (A - 1)``: 25 for the default, 39 for the hard one.
 
 Actions: 5 (no-op, up, down, left, right); dead agents' actions are ignored. The
 original's 7 actions include rotations, which a grid without headings does not need.
@@ -129,7 +129,7 @@ class DungeonEscape(core.Env):
         self.num_agents = p.num_agents
         self.num_dragons = 1 + p.num_chasers
         self.num_actions = 5
-        self.obs_dim = 18 + 3 * self.num_dragons + 4 * (p.num_agents - 1)
+        self.obs_dim = 14 + 3 * self.num_dragons + 4 * (p.num_agents - 1)
         self.door = jnp.array([0, p.size // 2], jnp.int32)
         self.portal = jnp.array([p.size - 1, p.size // 2], jnp.int32)
         others = (np.arange(p.num_agents)[:, None] + np.arange(1, p.num_agents)[None, :]) % p.num_agents

@@ -1,0 +1,69 @@
+"""MA-POCA: a value and counterfactual baselines over the live agents only.
+
+For an environment step t with live agents ``{i : active[t, i]}``:
+
+* team reward ``r_t = group_reward_t + sum_i reward_t^i``;
+* group value ``V_t = V({o^i_t : i active})`` (the attention critic sees only
+  live agents; no absorbing states);
+* group lambda-return, the same target for the value and for every baseline,
+  ``G_t = r_t + gamma [(1 - lambda) V_{t+1} + lambda G_{t+1}]`` with the bracket
+  0 where the group terminated and ``V`` of the true final observation where it
+  was truncated or the segment ends;
+* counterfactual baseline of agent j, ``b^j_t = b({o^j_t} + {(o^i_t, a^i_t) : i != j})``
+  and advantage ``A^j_t = G_t - b^j_t`` for live (t, j), normalised over the batch.
+
+Posthumous credit: an agent that died at ``t_d`` is absent from every set after
+``t_d``, yet its advantage at ``t < t_d`` uses ``G_t``, which carries the group's
+rewards earned after its death.
+
+Critic loss (no value clipping: ML-Agents' value clipping is a no-op, its baseline
+clipping is dropped here too, deliberately, so both targets are plain regressions)::
+
+    L_critic = vf_coef * (mean_t (G_t - V_t)^2 + 0.5 * mean_{t,j live} (G_t - b^j_t)^2)
+
+with ``vf_coef = 0.5`` by default, i.e. ML-Agents' ``0.5 (L_V + 0.5 L_b)``.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from mapoca_jax.algos import common
+from mapoca_jax.networks import POCACritic
+
+
+def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int) -> common.Algorithm:
+    critic = POCACritic(num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads)
+
+    def init(key, obs, actions, active):
+        return critic.init(key, obs, actions, active)
+
+    def rollout(params, obs, actions, active, next_obs, next_active):
+        """``[B, ...]`` -> value ``[B]``, baseline ``[B, A]``, next_value ``[B]``."""
+        value, baseline = critic.apply(params, obs, actions, active)
+        next_value = critic.apply(params, next_obs, next_active, method=POCACritic.value)
+        return {"value": value, "baseline": baseline, "next_value": next_value}
+
+    def targets(traj: common.Trajectory, hp: common.HParams):
+        group_return = common.lambda_returns(
+            traj.team_reward,
+            traj.critic["next_value"],
+            traj.terminated,
+            traj.done,
+            hp.gamma,
+            hp.gae_lambda,
+        )  # [T, B]
+        advantage = group_return[..., None] - traj.critic["baseline"]  # [T, B, A]
+        return {"group_return": group_return}, advantage
+
+    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+        value, baseline = critic.apply(params, batch.obs, batch.action, batch.active)
+        G = tgt["group_return"]
+        any_live = jnp.any(batch.active, axis=-1)
+        value_loss = common.masked_mean(jnp.square(G - value), any_live)
+        baseline_loss = common.masked_mean(jnp.square(G[..., None] - baseline), batch.active)
+        loss = hp.vf_coef * (value_loss + 0.5 * baseline_loss)
+        return loss, {"value_loss": value_loss, "baseline_loss": baseline_loss}
+
+    return common.Algorithm("mapoca", init, rollout, targets, critic_loss)
+

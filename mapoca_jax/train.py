@@ -1,0 +1,505 @@
+"""The trainer: rollouts, returns and PPO-style updates in one compiled program.
+
+Read top to bottom, ``make_trainer`` is the whole algorithm loop:
+
+1. ``rollout``: ``lax.scan`` over ``num_steps`` steps of ``num_envs`` vmapped
+   environments; the shared actor samples an action for every live slot and the
+   algorithm's critic evaluates what it needs (baselines, bootstrap values) with
+   the same parameters.
+2. ``algo.targets``: lambda-returns and per-agent advantages, normalised over the
+   live (step, agent) entries of the batch.
+3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
+   ``L = L_clip + L_critic - ent_coef * H``, all inside ``lax.scan``.
+
+``make_train(config)`` returns ``train(key, hparams=None)``, the whole run as one
+pure function (``jax.jit`` it, or ``jax.vmap`` it over keys and hyperparameters).
+The command line runs the same updates in jitted chunks so that the host can log,
+plot and checkpoint in between::
+
+    python -m mapoca_jax.train --env dungeon_escape
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import datetime
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import serialization, struct
+
+from mapoca_jax import algos, envs
+from mapoca_jax.algos.common import (
+    HParams,
+    Trajectory,
+    log_prob_and_entropy,
+    masked_mean,
+    normalize,
+    ppo_policy_loss,
+)
+from mapoca_jax.networks import Actor
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a run. Sizes and counts are static (they shape the
+    program); the floats in ``HParams`` may vary across a vmapped sweep."""
+
+    env: str = "dungeon_escape"
+    algo: str = "mapoca"
+    seed: int = 0
+    total_steps: int = 2_000_000  # environment steps (group transitions) in all
+    num_envs: int = 64
+    num_steps: int = 64  # rollout length per update; batch = num_envs * num_steps
+    num_epochs: int = 3
+    num_minibatches: int = 4
+    learning_rate: float = 1e-3
+    ent_coef: float = 0.01
+    clip_eps: float = 0.2
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.0  # 0 turns gradient clipping off (the paper uses none)
+    hidden: int = 64
+    layers: int = 2
+    heads: int = 4
+    log_every: int = 5  # updates between metric fetches (one metrics row per update)
+    env_kwargs: tuple[tuple[str, Any], ...] = ()  # overrides for envs.make
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_updates(self) -> int:
+        return self.total_steps // self.batch_size
+
+    def hparams(self) -> HParams:
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        return HParams(
+            learning_rate=f(self.learning_rate),
+            ent_coef=f(self.ent_coef),
+            clip_eps=f(self.clip_eps),
+            gamma=f(self.gamma),
+            gae_lambda=f(self.gae_lambda),
+            vf_coef=f(self.vf_coef),
+        )
+
+    def validate(self) -> None:
+        """Raise ``ValueError`` with one line saying what is wrong and what is allowed."""
+        if self.env not in envs.names():
+            raise ValueError(f"unknown env {self.env!r}; choose one of: {', '.join(envs.names())}")
+        if self.algo not in algos.names():
+            raise ValueError(f"unknown algo {self.algo!r}; choose one of: {', '.join(algos.names())}")
+        for name in ("num_envs", "num_steps", "num_epochs", "num_minibatches", "hidden", "layers", "heads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.log_every < 1:
+            raise ValueError(f"log_every must be a positive integer, got {self.log_every}")
+        if self.batch_size % self.num_minibatches:
+            raise ValueError(
+                f"num_envs * num_steps = {self.batch_size} does not divide into "
+                f"{self.num_minibatches} minibatches"
+            )
+        if self.total_steps < self.batch_size:
+            raise ValueError(
+                f"total_steps ({self.total_steps}) must be at least num_envs * num_steps ({self.batch_size})"
+            )
+        if self.hidden % self.heads:
+            raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0)):
+            value = getattr(self, name)
+            if not lo <= value <= hi:
+                raise ValueError(f"{name} must be in [{lo}, {hi}], got {value}")
+        for name in ("learning_rate", "clip_eps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("ent_coef", "vf_coef", "max_grad_norm"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        envs.make(self.env, **dict(self.env_kwargs))
+
+
+@struct.dataclass
+class RunnerState:
+    """Everything that carries over from one update to the next."""
+
+    params: Any  # {"actor": ..., "critic": ...}
+    opt_state: Any
+    env_state: Any  # [B, ...]
+    obs: jax.Array  # [B, A, D]
+    active: jax.Array  # [B, A]
+    action_mask: jax.Array  # [B, A, U]
+    key: jax.Array
+    episode_return: jax.Array  # [B] running team return of the current episodes
+    episode_length: jax.Array  # [B]
+    update: jax.Array  # [] int32
+
+
+class Trainer(NamedTuple):
+    """The pure functions of a run: ``init(key, hp)``, ``update(state, hp)``,
+    ``run_chunk(state, hp, n)`` (n updates, metrics stacked ``[n]``) and
+    ``train(key, hp)`` (the whole run)."""
+
+    config: TrainConfig
+    env: envs.Env
+    algo: Any
+    actor: Actor
+    init: Any
+    update: Any
+    run_chunk: Any
+    train: Any
+
+
+def make_trainer(config: TrainConfig) -> Trainer:
+    env = envs.make(config.env, **dict(config.env_kwargs))
+    algo = algos.make(config.algo, env, config)
+    actor = Actor(env.num_actions, hidden=config.hidden, layers=config.layers)
+    B, T, A = config.num_envs, config.num_steps, env.num_agents
+    M = config.batch_size // config.num_minibatches
+
+    def make_optimizer(learning_rate):
+        adam = optax.adam(learning_rate)
+        if config.max_grad_norm > 0:
+            return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+        return adam
+
+    tx = optax.inject_hyperparams(make_optimizer)(learning_rate=config.learning_rate)
+
+    def init(key: jax.Array, hp: HParams) -> RunnerState:
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        env_state, ts = jax.vmap(env.reset)(jax.random.split(k_env, B))
+        params = {
+            "actor": actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
+            "critic": algo.init(k_critic, ts.obs[0], jnp.zeros((A,), jnp.int32), ts.active[0]),
+        }
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.learning_rate, jnp.float32)
+        return RunnerState(
+            params=params,
+            opt_state=opt_state,
+            env_state=env_state,
+            obs=ts.obs,
+            active=ts.active,
+            action_mask=ts.action_mask,
+            key=key,
+            episode_return=jnp.zeros((B,), jnp.float32),
+            episode_length=jnp.zeros((B,), jnp.int32),
+            update=jnp.zeros((), jnp.int32),
+        )
+
+    def rollout(rs: RunnerState) -> tuple[RunnerState, Trajectory, dict]:
+        def step(rs: RunnerState, _):
+            key, k_act, k_env = jax.random.split(rs.key, 3)
+            logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+            action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
+            log_prob, _ = log_prob_and_entropy(logits, action)
+            env_state, ts = jax.vmap(env.step)(jax.random.split(k_env, B), rs.env_state, action)
+            critic_out = algo.rollout(
+                rs.params["critic"], rs.obs, action, rs.active, ts.final_obs, ts.final_active
+            )
+            transition = Trajectory(
+                obs=rs.obs,
+                active=rs.active,
+                action_mask=rs.action_mask,
+                action=action,
+                log_prob=jnp.where(rs.active, log_prob, 0.0),
+                reward=ts.reward,
+                group_reward=ts.group_reward,
+                terminated=ts.terminated,
+                truncated=ts.truncated,
+                next_active=ts.final_active,
+                critic=critic_out,
+            )
+            # Episode statistics, reduced to scalars at once (nothing piles up).
+            done = ts.done
+            episode_return = rs.episode_return + ts.group_reward + jnp.sum(ts.reward, axis=-1)
+            episode_length = rs.episode_length + 1
+            stats = {
+                "episodes": jnp.sum(done),
+                "return_sum": jnp.sum(jnp.where(done, episode_return, 0.0)),
+                "length_sum": jnp.sum(jnp.where(done, episode_length, 0)),
+                **{f"{k}_sum": jnp.sum(v) for k, v in ts.info.items()},
+            }
+            rs = rs.replace(
+                env_state=env_state,
+                obs=ts.obs,
+                active=ts.active,
+                action_mask=ts.action_mask,
+                key=key,
+                episode_return=jnp.where(done, 0.0, episode_return),
+                episode_length=jnp.where(done, 0, episode_length),
+            )
+            return rs, (transition, stats)
+
+        rs, (traj, stats) = jax.lax.scan(step, rs, None, length=T)
+        return rs, traj, jax.tree.map(jnp.sum, stats)
+
+    def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
+        logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
+        log_prob, entropy = log_prob_and_entropy(logits, batch.action)
+        policy_loss, clip_fraction = ppo_policy_loss(
+            log_prob, batch.log_prob, advantage, batch.active, hp.clip_eps
+        )
+        entropy = masked_mean(entropy, batch.active)
+        critic_loss, critic_metrics = algo.critic_loss(params["critic"], batch, targets, hp)
+        total = policy_loss + critic_loss - hp.ent_coef * entropy
+        metrics = {
+            "loss": total,
+            "policy_loss": policy_loss,
+            "entropy": entropy,
+            "approx_kl": masked_mean(batch.log_prob - log_prob, batch.active),
+            "clip_fraction": clip_fraction,
+            **critic_metrics,
+        }
+        return total, metrics
+
+    def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
+        rs, traj, stats = rollout(rs)
+        targets, advantage = algo.targets(traj, hp)
+        advantage = normalize(advantage, traj.active)
+        flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
+
+        def epoch(carry, key):
+            permutation = jax.random.permutation(key, T * B)
+            shuffled = jax.tree.map(
+                lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
+            )
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                grads, metrics = jax.grad(loss_fn, has_aux=True)(params, *mb, hp)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), metrics
+
+            return jax.lax.scan(minibatch, carry, shuffled)
+
+        key, k_epochs = jax.random.split(rs.key)
+        (params, opt_state), metrics = jax.lax.scan(
+            epoch, (rs.params, rs.opt_state), jax.random.split(k_epochs, config.num_epochs)
+        )
+        rs = rs.replace(params=params, opt_state=opt_state, key=key, update=rs.update + 1)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        return rs, {**metrics, **stats}
+
+    def run_chunk(rs: RunnerState, hp: HParams, n: int) -> tuple[RunnerState, dict]:
+        return jax.lax.scan(lambda s, _: update(s, hp), rs, None, length=n)
+
+    def train(key: jax.Array, hp: HParams | None = None) -> tuple[RunnerState, dict]:
+        hp = config.hparams() if hp is None else hp
+        return run_chunk(init(key, hp), hp, config.num_updates)
+
+    return Trainer(config, env, algo, actor, init, update, run_chunk, train)
+
+
+def make_train(config: TrainConfig):
+    """``train(key, hparams=None) -> (final RunnerState, metrics [num_updates])``."""
+    return make_trainer(config).train
+
+
+# -- metrics on the host ------------------------------------------------------------
+LOSS_KEYS = ("policy_loss", "value_loss", "baseline_loss", "entropy", "approx_kl", "clip_fraction")
+
+
+def summarize(raw: dict[str, np.ndarray], info_keys: Sequence[str]) -> list[dict[str, float]]:
+    """Per-update rows from a chunk's stacked metrics; episode means are NaN for an
+    update in which no episode ended."""
+    rows = []
+    for u in range(len(raw["episodes"])):
+        n = float(raw["episodes"][u])
+        mean = (lambda k: float(raw[k][u]) / n) if n > 0 else (lambda k: math.nan)
+        row = {
+            "episodes": n,
+            "episode_return": mean("return_sum"),
+            "episode_length": mean("length_sum"),
+            "success_rate": mean("success_sum"),
+        }
+        row.update({f"{k}_per_episode": mean(f"{k}_sum") for k in info_keys if k != "success"})
+        row.update({k: float(raw[k][u]) for k in LOSS_KEYS if k in raw})
+        rows.append(row)
+    return rows
+
+
+# -- the command line ---------------------------------------------------------------
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit code 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _parse_env_kwargs(items: Sequence[str]) -> tuple[tuple[str, Any], ...]:
+    pairs = []
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--env-kw takes KEY=VALUE, got {item!r}")
+        key, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        pairs.append((key, value))
+    return tuple(pairs)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="python -m mapoca_jax.train",
+        description="Train cooperative multi-agent policies (MA-POCA and baselines) end to end in JAX.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    defaults = TrainConfig()
+    helps = {
+        "env": f"environment: {', '.join(envs.names())}",
+        "algo": f"algorithm: {', '.join(algos.names())}",
+        "total_steps": "environment steps in all",
+        "num_steps": "rollout length per update",
+        "log_every": "updates between metric fetches (one metrics row per update)",
+        "max_grad_norm": "global gradient-norm clip (0: off)",
+    }
+    for field in dataclasses.fields(TrainConfig):
+        if field.name == "env_kwargs":
+            continue
+        flag = "--" + field.name.replace("_", "-")
+        default = getattr(defaults, field.name)
+        parser.add_argument(flag, type=type(default), default=default, help=helps.get(field.name, " "))
+    parser.add_argument(
+        "--env-kw", nargs="*", default=[], metavar="KEY=VALUE", help="environment parameters, e.g. size=9"
+    )
+    parser.add_argument("--out", default=None, help="run folder (default: runs/ENV-ALGO-sSEED-TIME)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
+    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "env_kwargs"}
+    return TrainConfig(**values, env_kwargs=_parse_env_kwargs(args.env_kw))
+
+
+def run(config: TrainConfig, out: str, quiet: bool = False) -> list[dict[str, float]]:
+    """Train with chunked host logging; write config, metrics, curve and checkpoint."""
+    from tqdm import tqdm
+
+    from mapoca_jax import plot
+
+    trainer = make_trainer(config)
+    hp = config.hparams()
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump({**dataclasses.asdict(config), "env_kwargs": dict(config.env_kwargs)}, f, indent=2)
+
+    t0 = time.perf_counter()
+    rs = jax.jit(trainer.init)(jax.random.PRNGKey(config.seed), hp)
+    # One compiled update, called repeatedly: dispatch is asynchronous, so the
+    # host only waits when it fetches a chunk of metrics every ``log_every`` updates.
+    update = jax.jit(trainer.update).lower(rs, hp).compile()
+    compile_time = time.perf_counter() - t0
+
+    fields = ["update", "env_steps", "wall_time", "steps_per_second"]
+    rows: list[dict[str, float]] = []
+    bar = tqdm(total=config.num_updates * config.batch_size, unit="step", unit_scale=True, disable=quiet)
+    bar.set_description(f"{config.algo} on {config.env} (compiled in {compile_time:.1f}s)")
+    start = time.perf_counter()
+    with open(os.path.join(out, "metrics.csv"), "w", newline="") as f:
+        writer = None
+        while len(rows) < config.num_updates:
+            n = min(config.log_every, config.num_updates - len(rows))
+            tic = time.perf_counter()
+            pending = []
+            for _ in range(n):
+                rs, metrics = update(rs, hp)
+                pending.append(metrics)
+            raw = jax.device_get(jax.tree.map(lambda *x: jnp.stack(x), *pending))
+            elapsed = time.perf_counter() - tic
+            for row in summarize(raw, trainer.env.info_keys):
+                row = {
+                    "update": len(rows) + 1,
+                    "env_steps": (len(rows) + 1) * config.batch_size,
+                    "wall_time": round(time.perf_counter() - start, 3),
+                    "steps_per_second": n * config.batch_size / elapsed,
+                    **row,
+                }
+                if writer is None:
+                    writer = csv.DictWriter(f, fieldnames=fields + [k for k in row if k not in fields])
+                    writer.writeheader()
+                writer.writerow(row)
+                rows.append(row)
+            f.flush()
+            bar.update(n * config.batch_size)
+            recent = [r for r in rows[-25:] if not math.isnan(r["episode_return"])]
+            if recent:
+                bar.set_postfix(
+                    ret=f"{np.mean([r['episode_return'] for r in recent]):.3f}",
+                    success=f"{np.mean([r['success_rate'] for r in recent]):.2f}",
+                    sps=f"{rows[-1]['steps_per_second']:.0f}",
+                )
+    bar.close()
+    train_time = time.perf_counter() - start
+
+    save_checkpoint(os.path.join(out, "checkpoint"), rs, config)
+    plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"{config.algo} on {config.env}")
+    summary = {
+        "compile_seconds": compile_time,
+        "train_seconds": train_time,
+        "env_steps": len(rows) * config.batch_size,
+        "steps_per_second": len(rows) * config.batch_size / train_time,
+        "final_episode_return": _tail_mean(rows, "episode_return"),
+        "final_success_rate": _tail_mean(rows, "success_rate"),
+    }
+    with open(os.path.join(out, "summary.json"), "w") as f:
+        json.dump(summary, f, indent=2)
+    if not quiet:
+        print(
+            f"done: {summary['env_steps']:,} env steps in {train_time:.1f}s "
+            f"({summary['steps_per_second']:,.0f} steps/s) + {compile_time:.1f}s compile; "
+            f"final return {summary['final_episode_return']:.3f}, "
+            f"success {summary['final_success_rate']:.3f}; run folder {out}"
+        )
+    return rows
+
+
+def _tail_mean(rows: list[dict[str, float]], key: str, frac: float = 0.05) -> float:
+    tail = rows[-max(1, int(len(rows) * frac)) :]
+    values = [r[key] for r in tail if not math.isnan(r[key])]
+    return float(np.mean(values)) if values else math.nan
+
+
+def save_checkpoint(path: str, rs: RunnerState, config: TrainConfig) -> None:
+    """Parameters as msgpack (no pickle) and a JSON description beside them."""
+    os.makedirs(path, exist_ok=True)
+    tmp = os.path.join(path, "params.msgpack.tmp")
+    with open(tmp, "wb") as f:
+        f.write(serialization.to_bytes(jax.device_get(rs.params)))
+    os.replace(tmp, os.path.join(path, "params.msgpack"))
+    meta = {"update": int(rs.update), "env_steps": int(rs.update) * config.batch_size, "env": config.env}
+    with open(os.path.join(path, "meta.json"), "w") as f:
+        json.dump(meta, f, indent=2)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = config_from_args(args)
+        config.validate()
+    except ValueError as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    out = args.out or os.path.join("runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}")
+    if os.path.exists(os.path.join(out, "metrics.csv")):
+        parser.exit(2, f"{parser.prog}: error: run folder {out} already holds a run; choose another --out\n")
+    run(config, out, quiet=args.quiet)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

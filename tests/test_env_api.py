@@ -1,0 +1,98 @@
+"""The padded-slot contract, checked for every registered environment."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapoca_jax import envs
+
+
+@functools.cache
+def _runner(name: str, steps: int, num_envs: int):
+    env = envs.make(name)
+
+    def run(key):
+        state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+
+        def body(carry, k):
+            state, ts = carry
+            ka, ks = jax.random.split(k)
+            logits = jnp.where(ts.action_mask, 0.0, -1e9)
+            actions = jax.random.categorical(ka, logits)
+            acted = ts.active
+            state, ts = jax.vmap(env.step)(jax.random.split(ks, num_envs), state, actions)
+            return (state, ts), (ts, state.time, acted)
+
+        _, out = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
+        return ts, out
+
+    return jax.jit(run)
+
+
+def _rollout(name: str, seed: int, steps: int, num_envs: int = 16):
+    """Random (masked) actions: the first TimeStep and the stacked ``[steps, B, ...]``
+    TimeSteps, episode clocks and who acted at each step."""
+    return _runner(name, steps, num_envs)(jax.random.PRNGKey(seed))
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_reset_and_step_shapes(name):
+    env = envs.make(name)
+    A, D, U = env.num_agents, env.obs_dim, env.num_actions
+    state, ts = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    for t in (ts, jax.jit(env.step)(jax.random.PRNGKey(1), state, jnp.zeros((A,), jnp.int32))[1]):
+        assert t.obs.shape == (A, D) and t.obs.dtype == jnp.float32
+        assert t.final_obs.shape == (A, D)
+        assert t.active.shape == (A,) and t.active.dtype == jnp.bool_
+        assert t.action_mask.shape == (A, U) and t.action_mask.dtype == jnp.bool_
+        assert t.reward.shape == (A,) and t.reward.dtype == jnp.float32
+        assert t.group_reward.shape == () and t.terminated.shape == () and t.truncated.shape == ()
+        assert set(t.info) == set(env.info_keys)
+    assert bool(jnp.any(ts.active)), "an episode starts with at least one live agent"
+
+
+@pytest.mark.parametrize("name", envs.names())
+@settings(max_examples=5, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1))
+def test_random_play_invariants(name, seed):
+    env = envs.make(name)
+    first, (ts, time, acted) = _rollout(name, seed, steps=min(3 * env.max_steps, 200))
+    for t in (first, ts):
+        obs, active = np.asarray(t.obs), np.asarray(t.active)
+        assert np.all(np.isfinite(obs))
+        assert np.all(obs[~active] == 0.0), "inactive slots observe zeros"
+        assert not np.any(np.asarray(t.action_mask)[~active]), "inactive slots may not act"
+        assert np.all(np.asarray(t.action_mask).sum(-1)[active] >= 1), "a live agent has an action"
+    term, trunc = np.asarray(ts.terminated), np.asarray(ts.truncated)
+    assert not np.any(term & trunc)
+    assert np.all(np.asarray(ts.reward)[~np.asarray(acted)] == 0.0), "only agents that acted are rewarded"
+    assert np.all(np.asarray(time) <= env.max_steps)
+    assert np.all(np.asarray(time)[term | trunc] == 0), "a finished episode auto-resets"
+    for k, v in ts.info.items():
+        assert np.all(np.isfinite(np.asarray(v))), k
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_same_key_same_episode(name):
+    env = envs.make(name)
+    a = _rollout(name, 3, steps=20, num_envs=4)
+    b = _rollout(name, 4 - 1, steps=20, num_envs=4)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_make_rejects_unknown_names_and_values():
+    with pytest.raises(ValueError, match="choose one of"):
+        envs.make("no_such_env")
+    name = envs.names()[0]
+    with pytest.raises(ValueError, match="valid"):
+        envs.make(name, not_a_parameter=1)
+    with pytest.raises(ValueError, match="max_steps"):
+        envs.make(name, max_steps=0)
+    with pytest.raises(ValueError, match="must be int"):
+        envs.make(name, max_steps="ten")
