@@ -70,34 +70,83 @@ class Actor(nn.Module):
         return jnp.where(action_mask, logits, MASKED_LOGIT)
 
 
+def _layer_norm(x: jax.Array, eps: float = 1e-5) -> jax.Array:
+    """LayerNorm over the last axis without learnable scale or bias."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
+def select_own(own: jax.Array, other: jax.Array, trailing: int) -> jax.Array:
+    """Counterfactual sets from two per-agent arrays ``[..., A, *rest]``.
+
+    Returns ``[..., A, A, *rest]`` where entry ``(j, i)`` is ``own[i]`` if
+    ``i == j`` else ``other[i]``; ``trailing = len(rest)``."""
+    A = own.shape[-1 - trailing]
+    eye = jnp.eye(A, dtype=bool).reshape((A, A) + (1,) * trailing)
+    return jnp.where(eye, jnp.expand_dims(own, -2 - trailing), jnp.expand_dims(other, -2 - trailing))
+
+
 class ResidualSelfAttention(nn.Module):
     """Masked multi-head self-attention with a residual connection (ML-Agents' RSA).
 
     ``x [..., N, H]`` and ``mask [..., N]`` -> ``[..., N, H]``:
-    ``LN(x + W_o MHA(LN(x)))`` with LayerNorms without learnable scale or bias,
-    scores divided by ``sqrt(H)`` (the full embedding size, as ML-Agents does) and
-    masked keys set to ``MASKED_SCORE``. Rows of masked entities are computed but
-    meaningless; callers pool with the same mask."""
+    ``LN(h + W_o MHA(h))`` with ``h = LN(x)``, LayerNorms without learnable scale or
+    bias, scores divided by ``sqrt(H)`` (the full embedding size, as ML-Agents does)
+    and masked keys set to ``MASKED_SCORE``. Rows of masked entities are computed
+    but meaningless; callers pool with the same mask.
 
+    Everything linear is done per entity: the output projection is applied to the
+    values before they are mixed, ``W_o sum_k w_qk v_k = sum_k w_qk (W_o v_k)``
+    (per head), so that :meth:`counterfactual` can build ``A`` sets of ``A``
+    entities from the projections of only ``2 A`` entities."""
+
+    embed: int
     heads: int = 4
 
-    @nn.compact
-    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
-        H = x.shape[-1]
-        if H % self.heads:
-            raise ValueError(f"embedding size {H} is not divisible by {self.heads} heads")
-        norm = lambda y: nn.LayerNorm(use_scale=False, use_bias=False)(y)
-        h = norm(x)
-        split = lambda y: y.reshape(y.shape[:-1] + (self.heads, H // self.heads))
-        q = split(nn.Dense(H, kernel_init=kaiming, name="query")(h))
-        k = split(nn.Dense(H, kernel_init=kaiming, name="key")(h))
-        v = split(nn.Dense(H, kernel_init=kaiming, name="value")(h))
-        scores = jnp.einsum("...qhd,...khd->...hqk", q, k) / jnp.sqrt(float(H))
+    def setup(self) -> None:
+        if self.embed % self.heads:
+            raise ValueError(f"embedding size {self.embed} is not divisible by {self.heads} heads")
+        self.query = nn.Dense(self.embed, kernel_init=kaiming)
+        self.key = nn.Dense(self.embed, kernel_init=kaiming)
+        self.value = nn.Dense(self.embed, kernel_init=kaiming)
+        self.out_kernel = self.param("out_kernel", kaiming, (self.embed, self.embed))
+        self.out_bias = self.param("out_bias", nn.initializers.zeros, (self.embed,))
+
+    def _entities(self, x: jax.Array):
+        """Per-entity work: ``h = LN(x)``, queries and keys ``[..., N, heads, H/heads]``
+        and output-projected values ``[..., N, heads, H]``."""
+        heads, d = self.heads, self.embed // self.heads
+        h = _layer_norm(x)
+        split = lambda y: y.reshape(y.shape[:-1] + (heads, d))
+        values = split(self.value(h))
+        projected = jnp.einsum("...nhd,hdo->...nho", values, self.out_kernel.reshape(heads, d, self.embed))
+        return h, split(self.query(h)), split(self.key(h)), projected
+
+    def _mix(self, h, q, k, u, mask):
+        scores = jnp.einsum("...qhd,...khd->...hqk", q, k) / jnp.sqrt(float(self.embed))
         scores = jnp.where(mask[..., None, None, :], scores, MASKED_SCORE)
         weights = jax.nn.softmax(scores, axis=-1)
-        out = jnp.einsum("...hqk,...khd->...qhd", weights, v).reshape(x.shape)
-        out = nn.Dense(H, kernel_init=kaiming, name="out")(out)
-        return norm(out + h)
+        out = jnp.einsum("...hqk,...kho->...qo", weights, u) + self.out_bias
+        return _layer_norm(out + h)
+
+    def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
+        return self._mix(*self._entities(x), mask)
+
+    def counterfactual(self, own: jax.Array, other: jax.Array, mask: jax.Array) -> jax.Array:
+        """The attention of ``A`` sets at once: set ``j`` holds ``own[j]`` and
+        ``other[i]`` for ``i != j``. ``own, other [..., A, H]``, ``mask [..., A]`` ->
+        ``[..., A (set), A (entity), H]``; equal to calling the block on each set."""
+        h_o, q_o, k_o, u_o = self._entities(own)
+        h_x, q_x, k_x, u_x = self._entities(other)
+        set_mask = jnp.broadcast_to(mask[..., None, :], mask.shape + mask.shape[-1:])
+        return self._mix(
+            select_own(h_o, h_x, 1),
+            select_own(q_o, q_x, 2),
+            select_own(k_o, k_x, 2),
+            select_own(u_o, u_x, 2),
+            set_mask,
+        )
 
 
 class POCACritic(nn.Module):
@@ -120,34 +169,31 @@ class POCACritic(nn.Module):
     def setup(self) -> None:
         self.obs_encoder = nn.Dense(self.hidden, kernel_init=kaiming)
         self.obs_action_encoder = nn.Dense(self.hidden, kernel_init=kaiming)
-        self.attention = ResidualSelfAttention(self.heads)
+        self.attention = ResidualSelfAttention(self.hidden, self.heads)
         self.body = MLP([self.hidden] * self.layers)
         self.head = nn.Dense(1, kernel_init=kaiming)
 
-    def _readout(self, entities: jax.Array, mask: jax.Array) -> jax.Array:
-        """``entities [..., N, H]``, ``mask [..., N]`` -> scalar ``[...]``."""
-        pooled = masked_mean(self.attention(entities, mask), mask)
+    def _readout(self, attended: jax.Array, mask: jax.Array) -> jax.Array:
+        """Attended entities ``[..., N, H]``, ``mask [..., N]`` -> scalar ``[...]``."""
+        pooled = masked_mean(attended, mask)
         count = jnp.sum(mask, axis=-1, keepdims=True).astype(pooled.dtype)
         features = jnp.concatenate([self.body(pooled), 2.0 * count / self.max_agents - 1.0], axis=-1)
         return self.head(features)[..., 0]
 
     def value(self, obs: jax.Array, active: jax.Array) -> jax.Array:
-        return self._readout(nn.swish(self.obs_encoder(obs)), active)
+        g = nn.swish(self.obs_encoder(obs))
+        return self._readout(self.attention(g, active), active)
 
     def __call__(
         self, obs: jax.Array, actions: jax.Array, active: jax.Array, with_baseline: bool = True
     ) -> tuple[jax.Array, jax.Array | None]:
         g = nn.swish(self.obs_encoder(obs))  # [..., A, H]
-        value = self._readout(g, active)
+        value = self._readout(self.attention(g, active), active)
         if not with_baseline:
             return value, None
-        A = obs.shape[-2]
         onehot = jax.nn.one_hot(actions, self.num_actions, dtype=obs.dtype)
         f = nn.swish(self.obs_action_encoder(jnp.concatenate([obs, onehot], axis=-1)))  # [..., A, H]
-        # Set j (axis -3) holds agent j by observation and every other agent i by
-        # observation-action: entities [..., j, i, H].
-        own = jnp.eye(A, dtype=bool)[:, :, None]
-        entities = jnp.where(own, g[..., None, :, :], f[..., None, :, :])
-        mask = jnp.broadcast_to(active[..., None, :], active.shape[:-1] + (A, A))
-        baseline = self._readout(entities, mask)  # [..., A]
-        return value, baseline
+        # Set j holds agent j by observation and every other agent by observation-action.
+        attended = self.attention.counterfactual(g, f, active)  # [..., A (set), A, H]
+        set_mask = jnp.broadcast_to(active[..., None, :], active.shape + active.shape[-1:])
+        return value, self._readout(attended, set_mask)  # [..., A]

@@ -59,7 +59,7 @@ class TrainConfig:
     env: str = "dungeon_escape"
     algo: str = "mapoca"
     seed: int = 0
-    total_steps: int = 2_000_000  # environment steps (group transitions) in all
+    total_steps: int = 600_000  # environment steps (group transitions) in all
     num_envs: int = 64
     num_steps: int = 64  # rollout length per update; batch = num_envs * num_steps
     num_epochs: int = 3
@@ -318,7 +318,10 @@ def summarize(raw: dict[str, np.ndarray], info_keys: Sequence[str]) -> list[dict
     rows = []
     for u in range(len(raw["episodes"])):
         n = float(raw["episodes"][u])
-        mean = (lambda k: float(raw[k][u]) / n) if n > 0 else (lambda k: math.nan)
+
+        def mean(key: str, u: int = u, n: float = n) -> float:
+            return float(raw[key][u]) / n if n > 0 else math.nan
+
         row = {
             "episodes": n,
             "episode_return": mean("return_sum"),
@@ -381,7 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> TrainConfig:
-    values = {f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "env_kwargs"}
+    values = {
+        f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "env_kwargs"
+    }
     return TrainConfig(**values, env_kwargs=_parse_env_kwargs(args.env_kw))
 
 

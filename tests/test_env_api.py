@@ -79,7 +79,6 @@ def test_random_play_invariants(name, seed):
 
 @pytest.mark.parametrize("name", envs.names())
 def test_same_key_same_episode(name):
-    env = envs.make(name)
     a = _rollout(name, 3, steps=20, num_envs=4)
     b = _rollout(name, 4 - 1, steps=20, num_envs=4)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):

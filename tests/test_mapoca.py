@@ -30,7 +30,9 @@ def test_lambda_returns_match_a_python_loop():
     v = rng.normal(size=(T, B)).astype(np.float32)
     done = rng.random((T, B)) < 0.15
     term = done & (rng.random((T, B)) < 0.5)
-    got = common.lambda_returns(jnp.asarray(r), jnp.asarray(v), jnp.asarray(term), jnp.asarray(done), 0.97, 0.9)
+    got = common.lambda_returns(
+        jnp.asarray(r), jnp.asarray(v), jnp.asarray(term), jnp.asarray(done), 0.97, 0.9
+    )
     for b in range(B):
         want = _python_lambda_returns(r[:, b], v[:, b], term[:, b], done[:, b], 0.97, 0.9)
         np.testing.assert_allclose(np.asarray(got[:, b]), want, rtol=1e-5, atol=1e-5)
@@ -87,6 +89,42 @@ def test_critic_ignores_extra_inactive_slots_whatever_they_hold():
     np.testing.assert_allclose(bp[:, :A], b, rtol=1e-5, atol=1e-5)
 
 
+def test_counterfactual_sets_equal_attention_over_each_set_built_by_hand():
+    A, H = 4, 16
+    rsa = ResidualSelfAttention(H, 4)
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(7), 3)
+    own, other = jax.random.normal(k1, (2, A, H)), jax.random.normal(k2, (2, A, H))
+    mask = jnp.array([[True, True, False, True], [False, True, True, True]])
+    params = rsa.init(k3, own, mask)
+    fast = rsa.apply(params, own, other, mask, method=ResidualSelfAttention.counterfactual)
+    for j in range(A):
+        entities = other.at[:, j].set(own[:, j])
+        np.testing.assert_allclose(fast[:, j], rsa.apply(params, entities, mask), rtol=1e-5, atol=1e-5)
+
+
+def _naive_attention(x, mask, params, heads=4):
+    """The textbook block, written out: LN, Q/K/V, softmax, W_o, residual, LN."""
+    p = params["params"]
+    ln = lambda y: (y - y.mean(-1, keepdims=True)) / jnp.sqrt(y.var(-1, keepdims=True) + 1e-5)
+    h = ln(x)
+    H = x.shape[-1]
+    q, k, v = (h @ p[n]["kernel"] + p[n]["bias"] for n in ("query", "key", "value"))
+    split = lambda y: y.reshape(y.shape[:-1] + (heads, H // heads))
+    s = jnp.einsum("nhd,mhd->hnm", split(q), split(k)) / jnp.sqrt(float(H))
+    s = jnp.where(mask[None, None, :], s, -1e6)
+    o = jnp.einsum("hnm,mhd->nhd", jax.nn.softmax(s, -1), split(v)).reshape(x.shape)
+    return ln(o @ p["out_kernel"] + p["out_bias"] + h)
+
+
+def test_attention_block_matches_the_textbook_formula():
+    H = 16
+    x = jax.random.normal(jax.random.PRNGKey(8), (5, H))
+    mask = jnp.array([True, False, True, True, False])
+    rsa = ResidualSelfAttention(H, 4)
+    params = rsa.init(jax.random.PRNGKey(9), x, mask)
+    np.testing.assert_allclose(rsa.apply(params, x, mask), _naive_attention(x, mask, params), atol=1e-4)
+
+
 def test_baseline_of_j_ignores_j_action_but_not_others():
     A, D, U = 3, 6, 4
     critic, params = _critic_and_params(A, D, U)
@@ -114,8 +152,8 @@ def test_empty_sets_are_finite_with_finite_gradients():
 
     grads = jax.grad(loss)(params)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
-    x = jnp.ones((3, 0 + A, 8))
-    out = ResidualSelfAttention(4).init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((3, A), bool))[0]
+    x = jnp.ones((3, A, 8))
+    out = ResidualSelfAttention(8, 4).init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((3, A), bool))[0]
     assert np.all(np.isfinite(out))
     assert np.all(masked_mean(x, jnp.zeros((3, A), bool)) == 0.0)
 

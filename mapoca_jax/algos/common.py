@@ -89,9 +89,7 @@ def lambda_returns(
         g = r + gamma * bracket
         return g, g
 
-    _, returns = jax.lax.scan(
-        backwards, next_value[-1], (reward, next_value, terminated, done), reverse=True
-    )
+    _, returns = jax.lax.scan(backwards, next_value[-1], (reward, next_value, terminated, done), reverse=True)
     return returns
 
 

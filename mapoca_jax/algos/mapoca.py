@@ -33,7 +33,9 @@ from mapoca_jax.networks import POCACritic
 
 
 def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int) -> common.Algorithm:
-    critic = POCACritic(num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads)
+    critic = POCACritic(
+        num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads
+    )
 
     def init(key, obs, actions, active):
         return critic.init(key, obs, actions, active)
@@ -66,4 +68,3 @@ def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int
         return loss, {"value_loss": value_loss, "baseline_loss": baseline_loss}
 
     return common.Algorithm("mapoca", init, rollout, targets, critic_loss)
-

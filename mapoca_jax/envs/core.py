@@ -25,7 +25,8 @@ dataclass validated by :func:`make`.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, ClassVar
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -218,8 +219,7 @@ def make(name: str, **overrides: Any) -> Env:
             overrides[key] = value
         if expected in (int, float, bool) and type(value) is not expected:
             raise ValueError(
-                f"parameter {key!r} of environment {name!r} must be {expected.__name__}, "
-                f"got {value!r}"
+                f"parameter {key!r} of environment {name!r} must be {expected.__name__}, got {value!r}"
             )
     params = dataclasses.replace(params, **overrides)
     check = getattr(params, "validate", None)

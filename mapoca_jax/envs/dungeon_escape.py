@@ -31,7 +31,8 @@ Rules, in the order applied within one step
     dragon_speed_max)`` (the original draws its walk speed from U(1, 7)).
 
 Variants
-    ``dungeon_escape``: 3 agents, 1 dragon, speed ``U(0.2, 0.6)``.
+    ``dungeon_escape``: 3 agents, 1 dragon, speed ``U(0.2, 0.5)`` (at most half the
+    agents' speed, so that nearly every episode can be won).
     ``dungeon_escape_hard``: the paper's hard version, 5 agents and 3 dragons of
     fixed speed 0.4 (the paper's 3 on the U(1, 7) scale); dragon 0 carries the key
     to the portal, dragons 1 and 2 chase the nearest live agent; any dragon
@@ -56,7 +57,7 @@ original's 7 actions include rotations, which a grid without headings does not n
 
 Parameters (``envs.make("dungeon_escape", **overrides)``)
     num_agents (3), num_chasers (0), size (7), view_radius (4),
-    dragon_speed_min (0.2), dragon_speed_max (0.6), max_steps (50; the original's
+    dragon_speed_min (0.2), dragon_speed_max (0.5), max_steps (50; the original's
     3000 decisions in a far larger room).
 """
 
@@ -82,7 +83,7 @@ class DungeonParams:
     size: int = 7
     view_radius: int = 4
     dragon_speed_min: float = 0.2
-    dragon_speed_max: float = 0.6
+    dragon_speed_max: float = 0.5
     max_steps: int = 50
 
     def validate(self) -> None:
@@ -241,7 +242,10 @@ class DungeonEscape(core.Env):
 
         A = self.num_agents
         walls = jnp.concatenate([pos, (p.size - 1) - pos], axis=-1)[:, jnp.array([0, 2, 1, 3])] / (p.size - 1)
-        dragons = seen(jnp.broadcast_to(s.dragon_pos, (A,) + s.dragon_pos.shape), jnp.broadcast_to(s.dragon_alive, (A, self.num_dragons)))
+        dragons = seen(
+            jnp.broadcast_to(s.dragon_pos, (A,) + s.dragon_pos.shape),
+            jnp.broadcast_to(s.dragon_alive, (A, self.num_dragons)),
+        )
         key = seen(jnp.broadcast_to(s.key_pos, (A, 1, 2)), jnp.broadcast_to(s.key_on_ground, (A, 1)))
         door = seen(jnp.broadcast_to(self.door, (A, 1, 2)), jnp.ones((A, 1), bool))
         portal = seen(jnp.broadcast_to(self.portal, (A, 1, 2)), jnp.ones((A, 1), bool))
@@ -294,5 +298,13 @@ core.register("dungeon_escape", DungeonEscape, DungeonParams())
 core.register(
     "dungeon_escape_hard",
     DungeonEscape,
-    DungeonParams(num_agents=5, num_chasers=2, size=9, view_radius=4, dragon_speed_min=0.4, dragon_speed_max=0.4, max_steps=80),
+    DungeonParams(
+        num_agents=5,
+        num_chasers=2,
+        size=9,
+        view_radius=4,
+        dragon_speed_min=0.4,
+        dragon_speed_max=0.4,
+        max_steps=80,
+    ),
 )

@@ -1,0 +1,127 @@
+"""The trainer end to end: the pure train function, the CLI, and learning."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from mapoca_jax import envs
+from mapoca_jax.train import TrainConfig, main, make_train
+
+TINY = dict(total_steps=2048, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1)
+
+
+def test_train_is_one_pure_jittable_function():
+    config = TrainConfig(**TINY)
+    state, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(0))
+    assert metrics["policy_loss"].shape == (config.num_updates,)
+    assert int(state.update) == config.num_updates
+    assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state.params))
+    assert all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values())
+
+
+def test_cli_writes_a_complete_run_folder(tmp_path):
+    out = tmp_path / "run"
+    args = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    assert main(args + ["--out", str(out), "--quiet", "--log-every", "2"]) == 0
+    for name in ("config.json", "metrics.csv", "curves.png", "summary.json", "checkpoint/params.msgpack"):
+        assert (out / name).exists(), name
+    with open(out / "metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == TrainConfig(**TINY).num_updates
+    for col in (
+        "env_steps",
+        "episode_return",
+        "success_rate",
+        "episode_length",
+        "policy_loss",
+        "value_loss",
+        "entropy",
+        "steps_per_second",
+    ):
+        assert col in rows[0], col
+    assert json.loads((out / "config.json").read_text())["num_envs"] == TINY["num_envs"]
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--env", "nope"], "unknown env 'nope'"),
+        (["--algo", "nope"], "unknown algo 'nope'"),
+        (["--num-envs", "0"], "num_envs must be a positive integer"),
+        (["--num-envs", "6", "--num-steps", "5", "--num-minibatches", "4"], "does not divide"),
+        (["--gamma", "1.5"], "gamma must be in"),
+        (["--learning-rate", "-1"], "learning_rate must be > 0"),
+        (["--total-steps", "10"], "total_steps"),
+        (["--env-kw", "size=2"], "size must be >= 5"),
+        (["--env-kw", "colour=3"], "unknown parameter"),
+        (["--hidden", "30", "--heads", "4"], "divisible"),
+        (["--no-such-flag"], "unrecognized arguments"),
+        (["--num-envs", "many"], "invalid int value"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(args + ["--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()
+
+
+def test_bad_input_from_a_real_process_has_no_traceback(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mapoca_jax.train", "--num-minibatches", "0", "--out", str(tmp_path / "r")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().count("\n") == 0 and "num_minibatches" in proc.stderr
+    assert not (tmp_path / "r").exists()
+
+
+def test_existing_run_folder_is_not_overwritten(tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "metrics.csv").write_text("precious\n")
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(out)])
+    assert exc.value.code == 2
+    assert (out / "metrics.csv").read_text() == "precious\n"
+
+
+def _random_policy_success(env_name: str, episodes_envs: int = 512, steps: int = 400) -> float:
+    env = envs.make(env_name)
+
+    def run(key):
+        state, ts = jax.vmap(env.reset)(jax.random.split(key, episodes_envs))
+
+        def body(carry, k):
+            state, _ = carry
+            ka, ks = jax.random.split(k)
+            a = jax.random.randint(ka, (episodes_envs, env.num_agents), 0, env.num_actions)
+            state, ts = jax.vmap(env.step)(jax.random.split(ks, episodes_envs), state, a)
+            return (state, ts), (ts.done.sum(), ts.info["success"].sum())
+
+        _, (done, success) = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
+        return success.sum() / done.sum()
+
+    return float(jax.jit(run)(jax.random.PRNGKey(1)))
+
+
+def test_short_mapoca_run_beats_a_random_policy_on_dungeon_escape():
+    config = TrainConfig(total_steps=120_000, num_envs=64, num_steps=64, seed=0)
+    _, metrics = jax.jit(make_train(config))(jax.random.PRNGKey(config.seed))
+    m = jax.device_get(metrics)
+    last = slice(-5, None)
+    trained = m["success_sum"][last].sum() / m["episodes"][last].sum()
+    random_rate = _random_policy_success("dungeon_escape")
+    assert random_rate < 0.05
+    assert trained > max(4 * random_rate, 0.1), (trained, random_rate)
