@@ -5,7 +5,7 @@ Read top to bottom, ``make_trainer`` is the whole algorithm loop:
 1. ``rollout``: ``lax.scan`` over ``num_steps`` steps of ``num_envs`` vmapped
    environments; the shared actor samples an action for every live slot and the
    algorithm's critic evaluates what it needs (baselines, bootstrap values) with
-   the same parameters.
+   the same parameters, given the actor's action probabilities too.
 2. ``algo.targets``: lambda-returns and per-agent advantages, normalised over the
    live (step, agent) entries of the batch.
 3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
@@ -74,6 +74,12 @@ class TrainConfig:
     hidden: int = 64
     layers: int = 2
     heads: int = 4
+    # The PRNG behind every random draw of a run (actions, environments, minibatch
+    # order). "unsafe_rbg" uses XLA's RngBitGenerator: on CPU it halves the update
+    # time and compiles faster than the default "threefry2x32" (measured: 3.3 s vs
+    # 6.3 s per update, 33 s vs 55 s compile); it is deterministic, but its split
+    # streams carry no independence guarantee. Choose "threefry2x32" for that.
+    prng_impl: str = "unsafe_rbg"
     log_every: int = 5  # updates between metric fetches (one metrics row per update)
     env_kwargs: tuple[tuple[str, Any], ...] = ()  # overrides for envs.make
 
@@ -116,6 +122,8 @@ class TrainConfig:
             raise ValueError(
                 f"total_steps ({self.total_steps}) must be at least num_envs * num_steps ({self.batch_size})"
             )
+        if self.prng_impl not in PRNG_IMPLS:
+            raise ValueError(f"unknown prng_impl {self.prng_impl!r}; choose one of: {', '.join(PRNG_IMPLS)}")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
         for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0)):
@@ -162,6 +170,26 @@ class Trainer(NamedTuple):
     train: Any
 
 
+PRNG_IMPLS = ("threefry2x32", "rbg", "unsafe_rbg")
+
+
+def as_key(key: jax.Array | int, impl: str) -> jax.Array:
+    """A typed PRNG key of ``impl`` from an int seed, a legacy ``uint32`` key
+    (``jax.random.PRNGKey``) or a typed key of any implementation."""
+    if isinstance(key, int):
+        return jax.random.key(key, impl=impl)
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if str(jax.random.key_impl(key)) == impl:
+            return key
+        key = jax.random.key_data(key)
+    words = key.reshape(-1).astype(jnp.uint32)
+    typed = jax.random.key(words[0], impl=impl)
+    for w in range(1, words.shape[0]):
+        typed = jax.random.fold_in(typed, words[w])
+    return typed
+
+
 def make_trainer(config: TrainConfig) -> Trainer:
     env = envs.make(config.env, **dict(config.env_kwargs))
     algo = algos.make(config.algo, env, config)
@@ -178,6 +206,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
     tx = optax.inject_hyperparams(make_optimizer)(learning_rate=config.learning_rate)
 
     def init(key: jax.Array, hp: HParams) -> RunnerState:
+        key = as_key(key, config.prng_impl)
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         env_state, ts = jax.vmap(env.reset)(jax.random.split(k_env, B))
         params = {
@@ -206,8 +235,9 @@ def make_trainer(config: TrainConfig) -> Trainer:
             action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
             log_prob, _ = log_prob_and_entropy(logits, action)
             env_state, ts = jax.vmap(env.step)(jax.random.split(k_env, B), rs.env_state, action)
+            policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
             critic_out = algo.rollout(
-                rs.params["critic"], rs.obs, action, rs.active, ts.final_obs, ts.final_active
+                rs.params["critic"], rs.obs, action, rs.active, ts.final_obs, ts.final_active, policy
             )
             transition = Trajectory(
                 obs=rs.obs,
@@ -267,7 +297,11 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
     def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
         rs, traj, stats = rollout(rs)
-        targets, advantage = algo.targets(traj, hp)
+        # The algorithm may refresh statistics it keeps in its critic parameters
+        # (e.g. MAPPO's value normaliser); they reach the loss only through
+        # stop_gradient, so the optimiser leaves them as they are.
+        targets, advantage, critic_params = algo.targets(traj, hp, rs.params["critic"])
+        params = {**rs.params, "critic": critic_params}
         advantage = normalize(advantage, traj.active)
         flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
 
@@ -287,7 +321,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
         key, k_epochs = jax.random.split(rs.key)
         (params, opt_state), metrics = jax.lax.scan(
-            epoch, (rs.params, rs.opt_state), jax.random.split(k_epochs, config.num_epochs)
+            epoch, (params, rs.opt_state), jax.random.split(k_epochs, config.num_epochs)
         )
         rs = rs.replace(params=params, opt_state=opt_state, key=key, update=rs.update + 1)
         metrics = jax.tree.map(jnp.mean, metrics)
@@ -309,7 +343,15 @@ def make_train(config: TrainConfig):
 
 
 # -- metrics on the host ------------------------------------------------------------
-LOSS_KEYS = ("policy_loss", "value_loss", "baseline_loss", "entropy", "approx_kl", "clip_fraction")
+LOSS_KEYS = (
+    "policy_loss",
+    "value_loss",
+    "baseline_loss",
+    "q_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+)
 
 
 def summarize(raw: dict[str, np.ndarray], info_keys: Sequence[str]) -> list[dict[str, float]]:
