@@ -39,18 +39,17 @@ def make_state(env, pos, can_eat=None, can_press=None, active=None, food_present
     A = env.num_agents
     n = len(pos)
     pad = lambda xs, fill: jnp.asarray(list(xs) + [fill] * (A - n))
-    base = env._reset(jax.random.PRNGKey(0))
-    return base.replace(
+    return BatonPassState(
         agent_pos=jnp.asarray(list(pos) + [[0, 0]] * (A - n), jnp.int32),
         active=pad(active if active is not None else [True] * n, False),
         can_eat=pad(can_eat if can_eat is not None else [True] * n, False),
         can_press=pad(can_press if can_press is not None else [True] * n, False),
-        food_present=jnp.asarray(food_present),
-        foods_eaten=jnp.asarray(foods_eaten, jnp.int32),
-        time=jnp.asarray(time, jnp.int32),
         food_pos=jnp.asarray(FOOD, jnp.int32),
         button_pos=jnp.asarray(BUTTON, jnp.int32),
         exit_pos=jnp.asarray(EXIT, jnp.int32),
+        food_present=jnp.asarray(food_present),
+        foods_eaten=jnp.asarray(foods_eaten, jnp.int32),
+        time=jnp.asarray(time, jnp.int32),
     )
 
 
@@ -106,11 +105,26 @@ def test_registered_and_sizes():
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"max_agents": 1}, {"size": 4}, {"spawn_distance": 0}, {"spawn_distance": 7}, {"max_food": 0}],
+    [{"max_agents": 1}, {"size": 4}, {"spawn_distance": 0}, {"spawn_distance": 4}, {"max_food": 0}],
 )
 def test_invalid_params(overrides):
     with pytest.raises(ValueError):
         envs.make("baton_pass", **overrides)
+
+
+def test_spawn_ring_always_has_room():
+    """With spawn_distance <= size // 2, every button cell keeps >= 3 ring cells in the
+    grid, so one is free of the food and the exit."""
+    for size in range(5, 10):
+        for d in range(1, size // 2 + 1):
+            r = np.arange(-d, d + 1)
+            dx, dy = np.meshgrid(r, r, indexing="ij")
+            ring = np.stack([dx, dy], -1)[np.maximum(np.abs(dx), np.abs(dy)) == d]
+            cells = np.stack(np.meshgrid(np.arange(size), np.arange(size), indexing="ij"), -1).reshape(-1, 2)
+            cand = cells[:, None, :] + ring[None]
+            inside = np.all((cand >= 0) & (cand < size), -1).sum(-1)
+            assert inside.min() >= 3, (size, d)
+    envs.make("baton_pass", size=8, spawn_distance=4)
 
 
 def test_reset_layout():
@@ -133,7 +147,7 @@ def test_jit_and_vmap_reset_step():
     shape = lambda t: jax.tree.map(lambda x: (x.shape, x.dtype), t)
     assert shape(ts) == shape(ts2) and shape(s) == shape(s2)
     assert ts.obs.shape == (A, D) and ts.obs.dtype == jnp.float32
-    B = 5
+    B = 4096  # the shape test_reset_layout compiled for
     sb, tsb = jitted(ENV, "vreset")(jax.random.split(jax.random.PRNGKey(0), B))
     sb2, tsb2 = jitted(ENV, "vstep")(
         jax.random.split(jax.random.PRNGKey(1), B), sb, jnp.ones((B, A), jnp.int32)
@@ -154,7 +168,7 @@ def test_render():
 # -- observation layout ---------------------------------------------------------------
 def test_observation_layout():
     s = make_state(ENV, [[3, 3], [4, 2], [0, 6]], can_eat=[True, False, False], can_press=[True, True, False])
-    obs, active, mask = ENV.observe(s)
+    obs, active, mask = jitted(ENV, "observe")(s)
     o = np.asarray(obs[0])
     np.testing.assert_allclose(o[:4], [0.5, 0.5, 0.5, 0.5])  # walls
     np.testing.assert_allclose(o[4:6], [1, 1])  # can eat, can press
@@ -172,7 +186,7 @@ def test_observation_layout():
     assert np.all(np.asarray(obs[3:]) == 0) and not np.any(np.asarray(mask[3:]))
     assert np.all(np.asarray(mask[:3]))
     # the button reads "off" once the food is gone, and the food vanishes
-    obs_off, _, _ = ENV.observe(s.replace(food_present=jnp.asarray(False)))
+    obs_off, _, _ = jitted(ENV, "observe")(s.replace(food_present=jnp.asarray(False)))
     np.testing.assert_allclose(np.asarray(obs_off[0, 6:13]), [0, 0, 0, 2 / 3, 2 / 3, 1, 1])
 
 
@@ -201,18 +215,18 @@ def test_only_one_eater_and_only_agents_that_can_eat():
 
 
 @settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), button=st.tuples(st.integers(0, 6), st.integers(0, 6)))
-def test_pressing_spawns_an_agent_and_respawns_the_food(seed, button):
-    key = jax.random.PRNGKey(seed)
-    # a random layout, but the presser stands on the button (off), slot 1 taken
-    lay = ENV._reset(key)
-    bx, by = button
-    food = jnp.asarray([(bx + 1) % 7, by], jnp.int32)
-    exit_ = jnp.asarray([bx, (by + 3) % 7], jnp.int32)
-    s = make_state(ENV, [button, [bx, (by + 1) % 7]], can_eat=[False, False], can_press=[True, False])
-    s = s.replace(button_pos=jnp.asarray(button, jnp.int32), food_pos=food, exit_pos=exit_)
-    s = s.replace(food_present=jnp.asarray(False), agent_pos=s.agent_pos.at[1].set(lay.agent_pos[0]))
-    s = s.replace(agent_pos=jnp.where(jnp.all(s.agent_pos == exit_, -1)[:, None], food, s.agent_pos))
+@given(
+    seed=st.integers(0, 2**31 - 1), cells=st.lists(st.integers(0, 48), min_size=4, max_size=4, unique=True)
+)
+def test_pressing_spawns_an_agent_and_respawns_the_food(seed, cells):
+    # any layout; the presser stands on the (off) button, slot 1 holds a spent agent
+    button, food, exit_, other = ([c % 7, c // 7] for c in cells)
+    s = make_state(ENV, [button, other], can_eat=[False, False], can_press=[True, False], food_present=False)
+    s = s.replace(
+        button_pos=jnp.asarray(button, jnp.int32),
+        food_pos=jnp.asarray(food, jnp.int32),
+        exit_pos=jnp.asarray(exit_, jnp.int32),
+    )
     s2, ts = step(ENV, s, [NOOP, NOOP], seed=seed)
     assert float(ts.info["spawned"]) == 1 and not bool(ts.done)
     assert list(np.asarray(s2.active)) == [True, True, True, False, False, False], "lowest free slot"
@@ -252,7 +266,9 @@ def test_pressing_with_every_slot_taken_spawns_nothing():
 
 
 def test_entering_the_exit_leaves_the_slot():
-    s = make_state(ENV, [[1, 1], [0, 1], [3, 3]], can_eat=[False, False, True], can_press=[False, False, True])
+    s = make_state(
+        ENV, [[1, 1], [0, 1], [3, 3]], can_eat=[False, False, True], can_press=[False, False, True]
+    )
     s2, ts = step(ENV, s, [LEFT, DOWN, NOOP])
     assert list(np.asarray(ts.active[:3])) == [True, False, True]
     assert float(ts.info["exited"]) == 1 and float(ts.info["num_live"]) == 2
@@ -286,8 +302,10 @@ def test_food_cap_truncates_and_auto_reset_keeps_final_obs():
     assert bool(ts.truncated) and not bool(ts.terminated)
     assert float(ts.info["success"]) == 1 and float(ts.info["food_eaten"]) == 1
     # final_obs: the ended episode after the eating, built by hand
-    ended = make_state(ENV, [[1, 5], [3, 3]], can_eat=[False, False], can_press=[True, False], food_present=False)
-    final_obs, final_active, _ = ENV.observe(ended)
+    ended = make_state(
+        ENV, [[1, 5], [3, 3]], can_eat=[False, False], can_press=[True, False], food_present=False
+    )
+    final_obs, final_active, _ = jitted(ENV, "observe")(ended)
     np.testing.assert_array_equal(np.asarray(ts.final_obs), np.asarray(final_obs))
     np.testing.assert_array_equal(np.asarray(ts.final_active), np.asarray(final_active))
     assert float(ts.final_obs[0, 4]) == 0.0 and float(ts.final_obs[0, 5]) == 1.0
@@ -343,6 +361,11 @@ def test_play_invariants(env, seed, greedy):
     done = ts.terminated | ts.truncated
     assert np.all(states.time <= p.max_steps)
     assert np.all(episode_lengths(done) <= p.max_steps)
+    # the time limit cuts exactly at max_steps
+    last_step = states.time[:-1] == p.max_steps - 1
+    assert np.all(done[1:][last_step])
+    by_time = ts.truncated[1:] & (ts.info["success"][1:] == 0)
+    assert np.all(last_step[by_time])
     # flags live only in live slots; eat / press flips match the events
     assert not np.any(states.can_eat & ~states.active) and not np.any(states.can_press & ~states.active)
     prev_eat, prev_press = states.can_eat[:-1], states.can_press[:-1]

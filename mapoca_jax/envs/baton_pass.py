@@ -7,6 +7,9 @@ every agent can eat once and press once, so the group only keeps scoring if each
 newcomer carries on, and spent agents should leave (walk into the exit) because
 every live agent costs the group a little each step. An agent that presses and
 leaves earns its credit only after it is gone (posthumous credit assignment).
+Because eating needs the food (button on) and pressing needs the button off, the
+two alternate, and at any moment at most one live agent can still eat and at most
+one can still press: the newest one. The score is a relay.
 
 Arena
     A ``size x size`` grid (default 7), walls all round; cells may hold several
@@ -46,10 +49,11 @@ Scaling
     physics steps (4000 decisions), i.e. an agent that stays alive the whole episode
     costs the group 2.5. Here the same total is spread over ``max_steps`` decisions:
     ``-live_penalty * N / max_steps`` per step with ``live_penalty = 2.5``. The food
-    cap (20) is the original's. ``max_steps`` (200) is the scaled time limit: a
-    decent policy reaches the cap within it on most layouts. The original's agent
-    count is unbounded; here ``max_agents`` padded slots (default 6) bound it. The
-    scripted policy below never needs more than 3 live agents; 6 leaves a learner
+    cap (20) is the original's. ``max_steps`` (200) is the scaled time limit: the
+    scripted policy below reaches the cap within it on two layouts in three. The
+    original's agent count is unbounded; here ``max_agents`` padded slots (default
+    6) bound it. The scripted policy peaks at 2.3 live agents on average (at all 6
+    where food and button are close and the exit far); 6 slots leave a learner
     room to be slow to leave while keeping the critic, whose cost grows with the
     square of the slot count (the cube for the per-agent baselines), cheap on a CPU.
 
@@ -75,16 +79,23 @@ ignored. The original has 2 branches x 3 (move forward / back / none, rotate lef
 right / none) of a body with a heading; a grid without headings needs only the 4
 moves and the no-op.
 
-Parameters (``envs.make("baton_pass", **overrides)``)
-    max_agents (6), size (7), view_radius (3), spawn_distance (2; the original's
-    3 units from the button), max_food (20), live_penalty (2.5), random_layout
-    (True), max_steps (200).
+Info (scalars per step): ``success`` (1 when the food cap is reached),
+``food_eaten``, ``spawned`` (0 or 1 each), ``exited`` (agents that left) and
+``num_live`` (live agents after the step).
 
-Reference returns with the defaults (2048 episodes, ``scripts`` in the tests)
-    uniformly random actions: {RANDOM}; :meth:`BatonPass.greedy_actions`
-    (full-state scripted policy: eat if you can, else press if you can, else go
-    to the exit, stepping around the exit): {GREEDY}. The paper's trained
-    MA-POCA reaches 15 on the original.
+Parameters (``envs.make("baton_pass", **overrides)``)
+    max_agents (6), size (7), view_radius (3), spawn_distance (2, at most
+    ``size // 2``; the original's 3 units from the button), max_food (20),
+    live_penalty (2.5), random_layout (True), max_steps (200).
+
+Reference returns with the defaults (mean over 2048 episodes, one per layout)
+    uniformly random actions: -0.91 (0.58 foods; the live penalty outweighs the
+    food it stumbles on, and it often walks into the exit early);
+    :meth:`BatonPass.greedy_actions` (a full-state scripted policy: eat if you
+    can, else press if you can, else walk to the exit, stepping around it): 15.6
+    (18.6 foods, the cap in 66% of the episodes; with the fixed layout 15.7, the
+    cap always). The paper's trained MA-POCA reaches 15 on the original. Leaving
+    at once scores about 0, above random: a local optimum a learner may fall into.
 """
 
 from __future__ import annotations
@@ -117,9 +128,11 @@ class BatonPassParams:
         core.require(self.max_agents >= 2, f"max_agents must be >= 2, got {self.max_agents}")
         core.require(self.size >= 5, f"size must be >= 5, got {self.size}")
         core.require(self.view_radius >= 1, f"view_radius must be >= 1, got {self.view_radius}")
+        # size // 2 keeps at least 2 * spawn_distance + 1 ring cells inside the grid
+        # wherever the button is, so one is free of the food and the exit
         core.require(
-            1 <= self.spawn_distance <= self.size - 1,
-            f"spawn_distance must be in [1, size - 1] = [1, {self.size - 1}], got {self.spawn_distance}",
+            1 <= self.spawn_distance <= self.size // 2,
+            f"spawn_distance must be in [1, size // 2] = [1, {self.size // 2}], got {self.spawn_distance}",
         )
         core.require(self.max_food >= 1, f"max_food must be >= 1, got {self.max_food}")
         core.require(self.live_penalty >= 0.0, f"live_penalty must be >= 0, got {self.live_penalty}")
@@ -199,7 +212,7 @@ class BatonPass(core.Env):
     # -- one step ------------------------------------------------------------------
     def _spawn_cell(self, key: jax.Array, s: BatonPassState) -> jax.Array:
         """A random cell at distance ``spawn_distance`` from the button, inside the
-        grid, not the food or the exit (at least one exists for every layout)."""
+        grid, not the food or the exit (one exists for every layout, see validate)."""
         cand = s.button_pos + self._ring  # [K, 2]
         ok = jnp.all((cand >= 0) & (cand < self.params.size), -1)
         ok = ok & ~jnp.all(cand == s.food_pos, -1) & ~jnp.all(cand == s.exit_pos, -1)

@@ -25,6 +25,7 @@ dataclass validated by :func:`make`.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -212,20 +213,27 @@ def make(name: str, **overrides: Any) -> Env:
             f"unknown parameter(s) {', '.join(unknown)} for environment {name!r}; "
             f"valid: {', '.join(sorted(fields))}"
         )
-    for key, value in overrides.items():
-        expected = type(getattr(params, key))
-        if expected is float and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-            overrides[key] = value
-        if expected in (int, float, bool) and type(value) is not expected:
-            raise ValueError(
-                f"parameter {key!r} of environment {name!r} must be {expected.__name__}, got {value!r}"
-            )
+    for key, value in list(overrides.items()):
+        overrides[key] = _coerce(name, key, value, type(getattr(params, key)))
     params = dataclasses.replace(params, **overrides)
     check = getattr(params, "validate", None)
     if check is not None:
         check()
     return _REGISTRY[name][0](params)
+
+
+def _coerce(env: str, key: str, value: Any, expected: type) -> Any:
+    """``value`` as the parameter's type (numpy scalars welcome), or ValueError."""
+    ok = {
+        bool: isinstance(value, bool | np.bool_),
+        int: isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_),
+        float: isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_),
+    }.get(expected, True)
+    if not ok:
+        raise ValueError(
+            f"parameter {key!r} of environment {env!r} must be {expected.__name__}, got {value!r}"
+        )
+    return expected(value) if expected in (bool, int, float) else value
 
 
 def require(condition: bool, message: str) -> None:
