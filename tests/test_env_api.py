@@ -95,3 +95,22 @@ def test_make_rejects_unknown_names_and_values():
         envs.make(name, max_steps=0)
     with pytest.raises(ValueError, match="must be int"):
         envs.make(name, max_steps="ten")
+
+
+def test_render_cli_writes_a_gif(tmp_path):
+    from mapoca_jax.envs import render
+
+    out = tmp_path / "episode.gif"
+    assert render.main(["--env", "dungeon_escape", "--out", str(out), "--max-frames", "5"]) == 0
+    from PIL import Image
+
+    with Image.open(out) as im:
+        assert im.n_frames >= 2 and im.size[0] > 0
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_render_returns_an_rgb_frame(name):
+    env = envs.make(name)
+    state, _ = env.reset(jax.random.PRNGKey(0))
+    frame = env.render(state)
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8

@@ -134,29 +134,39 @@ class Env:
     def step(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
         """Advance one step; auto-resets when the episode ends (see module doc)."""
         key_step, key_reset = jax.random.split(key)
-        actions = jnp.asarray(actions, jnp.int32)
-        tr = self._transition(key_step, state, actions)
-        terminated = jnp.asarray(tr.terminated, bool)
-        truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= self.max_steps)) & ~terminated
-        done = terminated | truncated
-        final_obs, final_active, final_mask = self._observe_masked(tr.state)
-
+        state, ts = self.step_no_reset(key_step, state, actions)
         fresh = self._reset(key_reset)
         fresh_obs, fresh_active, fresh_mask = self._observe_masked(fresh)
-        next_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, tr.state)
+        done = ts.done
+        next_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, state)
+        ts = ts.replace(
+            obs=jnp.where(done, fresh_obs, ts.obs),
+            active=jnp.where(done, fresh_active, ts.active),
+            action_mask=jnp.where(done, fresh_mask, ts.action_mask),
+        )
+        return next_state, ts
+
+    def step_no_reset(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
+        """One step without the auto-reset: the state and observation stay those of
+        the episode, also when it ends (``ts.obs == ts.final_obs``)."""
+        actions = jnp.asarray(actions, jnp.int32)
+        tr = self._transition(key, state, actions)
+        terminated = jnp.asarray(tr.terminated, bool)
+        truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= self.max_steps)) & ~terminated
+        obs, active, mask = self._observe_masked(tr.state)
         ts = TimeStep(
-            obs=jnp.where(done, fresh_obs, final_obs),
-            active=jnp.where(done, fresh_active, final_active),
-            action_mask=jnp.where(done, fresh_mask, final_mask),
+            obs=obs,
+            active=active,
+            action_mask=mask,
             reward=jnp.asarray(tr.reward, jnp.float32),
             group_reward=jnp.asarray(tr.group_reward, jnp.float32),
             terminated=terminated,
             truncated=truncated,
-            final_obs=final_obs,
-            final_active=final_active,
+            final_obs=obs,
+            final_active=active,
             info={k: jnp.asarray(tr.info[k], jnp.float32) for k in self.info_keys},
         )
-        return next_state, ts
+        return tr.state, ts
 
     def observe(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
         """``(obs [A, D], active [A], action_mask [A, U])`` of a state."""
