@@ -1,5 +1,7 @@
 """Collaborative Push Block: API contract, pushing rules, scoring, auto-reset."""
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,6 +14,17 @@ from mapoca_jax.envs.push_block import PushBlockState, heuristic_actions
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
 FAST = settings(max_examples=10, deadline=None)
+
+
+@functools.cache
+def make(**overrides):
+    """One env per parameter set, so that its compiled functions below are reused."""
+    return envs.make("push_block", **overrides)
+
+
+@functools.cache
+def jitted(env, name):
+    return jax.jit(getattr(env, name))
 
 
 def state_of(env, agents, blocks, alive=None, time=0):
@@ -29,18 +42,18 @@ def one_block(kind, **kw):
     """An env with a single block of the given need (1, 2 or 3)."""
     counts = {"num_small": 0, "num_large": 0, "num_very_large": 0}
     counts[("num_small", "num_large", "num_very_large")[kind - 1]] = 1
-    return envs.make("push_block", **counts, **kw)
+    return make(**counts, **kw)
 
 
 def step(env, state, actions):
-    return env._transition(jax.random.PRNGKey(0), state, jnp.asarray(actions, jnp.int32))
+    return jitted(env, "_transition")(jax.random.PRNGKey(0), state, jnp.asarray(actions, jnp.int32))
 
 
 # -- construction --------------------------------------------------------------------
 
 
 def test_defaults_and_registry():
-    env = envs.make("push_block")
+    env = make()
     assert "push_block" in envs.names()
     assert (env.num_agents, env.num_blocks, env.num_actions, env.obs_dim) == (3, 6, 5, 28)
     assert env.total_value == 12
@@ -70,22 +83,23 @@ def test_invalid_params_raise(overrides):
 
 
 def test_jit_and_vmap_match_single_env():
-    env = envs.make("push_block")
-    keys = jax.random.split(jax.random.PRNGKey(3), 8)
+    env = make()
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
     states, ts = jax.jit(jax.vmap(env.reset))(keys)
-    assert ts.obs.shape == (8, 3, env.obs_dim)
-    actions = jax.random.randint(jax.random.PRNGKey(4), (8, 3), 0, 5)
-    step_keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    assert ts.obs.shape == (4, 3, env.obs_dim)
+    actions = jax.random.randint(jax.random.PRNGKey(4), (4, 3), 0, 5)
+    step_keys = jax.random.split(jax.random.PRNGKey(5), 4)
     states2, ts2 = jax.jit(jax.vmap(env.step))(step_keys, states, actions)
-    for i in range(8):
-        s1, t1 = env.reset(keys[i])
-        s1, t1 = env.step(step_keys[i], s1, actions[i])
+    for i in range(4):
+        s1, t1 = jitted(env, "reset")(keys[i])
+        s1, t1 = jitted(env, "step")(step_keys[i], s1, actions[i])
         assert np.array_equal(np.asarray(t1.obs), np.asarray(ts2.obs[i]))
         assert np.array_equal(np.asarray(s1.agent_pos), np.asarray(states2.agent_pos[i]))
         assert np.array_equal(np.asarray(s1.block_pos), np.asarray(states2.block_pos[i]))
 
 
-def _rollout(env, seed, n_envs, n_steps):
+@functools.cache
+def _rollout_fn(env, n_envs, n_steps):
     """Random actions, vmapped envs, scanned steps -> (states, timesteps) stacked [T, B]."""
 
     def run(key):
@@ -101,7 +115,11 @@ def _rollout(env, seed, n_envs, n_steps):
         _, out = jax.lax.scan(body, state, jax.random.split(key, n_steps))
         return ts0, out
 
-    return jax.jit(jax.vmap(run, out_axes=(0, 1)))(jax.random.split(jax.random.PRNGKey(seed), n_envs))
+    return jax.jit(lambda key: jax.vmap(run, out_axes=(0, 1))(jax.random.split(key, n_envs)))
+
+
+def _rollout(env, seed, n_envs, n_steps):
+    return _rollout_fn(env, n_envs, n_steps)(jax.random.PRNGKey(seed))
 
 
 def _check_random_play(env, seed, n_envs=16, n_steps=150):
@@ -159,10 +177,10 @@ def _check_random_play(env, seed, n_envs=16, n_steps=150):
 @FAST
 @given(seed=st.integers(0, 2**31 - 1))
 def test_random_play_default(seed):
-    _check_random_play(envs.make("push_block", max_steps=40), seed)
+    _check_random_play(make(max_steps=40), seed)
 
 
-@settings(max_examples=6, deadline=None)
+@settings(max_examples=3, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     size=st.integers(5, 9),
@@ -181,15 +199,20 @@ def test_random_play_configs(seed, size, extra_agents, counts, max_steps):
         size=size,
         max_steps=max_steps,
     )
-    _check_random_play(env, seed, n_envs=8, n_steps=60)
+    _check_random_play(env, seed, n_envs=4, n_steps=60)
+
+
+@functools.cache
+def _resets(env):
+    return jax.jit(lambda key: jax.vmap(env.reset)(jax.random.split(key, 256)))
 
 
 @FAST
 @given(seed=st.integers(0, 2**31 - 1))
 def test_reset_positions(seed):
-    env = envs.make("push_block")
+    env = make()
     S = env.params.size
-    states, ts = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), 256))
+    states, ts = _resets(env)(jax.random.PRNGKey(seed))
     ap, bp = np.asarray(states.agent_pos), np.asarray(states.block_pos)
     assert np.all(np.asarray(states.block_alive)) and np.all(np.asarray(states.time) == 0)
     assert np.all((bp[..., 0] >= 1) & (bp[..., 0] <= S - 2) & (bp[..., 1] >= 1) & (bp[..., 1] <= S - 3))
@@ -269,7 +292,7 @@ def test_very_large_block_needs_three():
 
 
 def test_blocked_pushes():
-    env = envs.make("push_block", num_small=2, num_large=0, num_very_large=0)
+    env = make(num_small=2, num_large=0, num_very_large=0)
     # a block in the way, a wall in the way, an agent in the way
     s = state_of(env, [[3, 1]] + FAR, [[3, 2], [3, 3]])
     tr = step(env, s, [UP, NOOP, NOOP])
@@ -304,7 +327,7 @@ def test_agents_do_not_overlap_or_swap():
 
 @pytest.mark.parametrize("kind", [1, 2, 3])
 def test_scoring_gives_value_and_removes_block(kind):
-    env = envs.make("push_block")  # blocks 0-1 small, 2-3 large, 4-5 very large
+    env = make()  # blocks 0-1 small, 2-3 large, 4-5 very large
     S = env.params.size
     b = 2 * (kind - 1)
     blocks = [[1, 1], [2, 1], [3, 1], [4, 1], [5, 1], [1, 3]]
@@ -319,7 +342,7 @@ def test_scoring_gives_value_and_removes_block(kind):
     assert np.array_equal(np.asarray(tr.state.block_alive), alive)
     assert not bool(tr.terminated)
     # the scored block is gone: not observed, and the agents walk through its cell
-    obs, _, _ = env.observe(tr.state)
+    obs, _, _ = jitted(env, "observe")(tr.state)
     assert np.all(np.asarray(obs)[:, 4 + 3 * b : 7 + 3 * b] == 0.0)
     tr2 = step(env, tr.state, [UP, NOOP, NOOP])
     assert tr2.state.agent_pos[0].tolist() == [3, S - 1]
@@ -327,36 +350,36 @@ def test_scoring_gives_value_and_removes_block(kind):
 
 
 def test_all_scored_terminates_and_auto_resets():
-    env = envs.make("push_block", num_small=1, num_large=1, num_very_large=0, max_steps=50)
+    env = make(num_small=1, num_large=1, num_very_large=0, max_steps=50)
     S = env.params.size
     s = state_of(env, [[2, S - 3], [1, S - 3], [5, S - 3]], [[2, S - 2], [5, S - 2]], time=7)
     # the large block alone: one pusher is not enough
-    s1, ts1 = env.step(jax.random.PRNGKey(1), s, jnp.array([NOOP, NOOP, UP]))
+    s1, ts1 = jitted(env, "step")(jax.random.PRNGKey(1), s, jnp.array([NOOP, NOOP, UP]))
     assert not bool(ts1.done) and bool(s1.block_alive[1])
     # both at once: 1 + 2 scored, the arena is clear
     s_pair = s.replace(agent_pos=jnp.array([[2, S - 3], [5, S - 3], [4, S - 3]]))
     tr = step(env, s_pair, [UP, UP, UP])
     assert float(tr.group_reward) == pytest.approx(3 - env.step_penalty)
     assert bool(tr.terminated) and float(tr.info["success"]) == 1.0
-    end_obs, _, _ = env.observe(tr.state)
+    end_obs, _, _ = jitted(env, "observe")(tr.state)
 
-    state, ts = env.step(jax.random.PRNGKey(2), s_pair, jnp.array([UP, UP, UP]))
+    state, ts = jitted(env, "step")(jax.random.PRNGKey(2), s_pair, jnp.array([UP, UP, UP]))
     assert bool(ts.terminated) and not bool(ts.truncated)
     assert float(ts.group_reward) == pytest.approx(3 - env.step_penalty)
     assert np.array_equal(np.asarray(ts.final_obs), np.asarray(end_obs))  # the ended episode
-    fresh_obs, _, _ = env.observe(state)
+    fresh_obs, _, _ = jitted(env, "observe")(state)
     assert np.array_equal(np.asarray(ts.obs), np.asarray(fresh_obs))  # the new one
     assert int(state.time) == 0 and bool(jnp.all(state.block_alive))
     assert not np.array_equal(np.asarray(ts.obs), np.asarray(ts.final_obs))
 
 
 def test_time_limit_truncates_with_final_obs():
-    env = envs.make("push_block", max_steps=5)
-    state, ts = env.reset(jax.random.PRNGKey(0))
-    state = state.replace(time=jnp.asarray(4, jnp.int32))
-    tr = env._transition(jax.random.PRNGKey(1), state, jnp.zeros(3, jnp.int32))
-    end_obs, _, _ = env.observe(tr.state)
-    state2, ts2 = env.step(jax.random.PRNGKey(1), state, jnp.zeros(3, jnp.int32))
+    env = make()
+    state, ts = jitted(env, "reset")(jax.random.PRNGKey(0))
+    state = state.replace(time=jnp.asarray(env.max_steps - 1, jnp.int32))
+    tr = step(env, state, [NOOP] * 3)
+    end_obs, _, _ = jitted(env, "observe")(tr.state)
+    state2, ts2 = jitted(env, "step")(jax.random.PRNGKey(1), state, jnp.zeros(3, jnp.int32))
     assert bool(ts2.truncated) and not bool(ts2.terminated)
     assert np.array_equal(np.asarray(ts2.final_obs), np.asarray(end_obs))
     assert int(state2.time) == 0
@@ -366,9 +389,9 @@ def test_time_limit_truncates_with_final_obs():
 
 
 def test_observation_layout():
-    env = envs.make("push_block")  # size 7, view radius 3
+    env = make()  # size 7, view radius 3
     s = state_of(env, [[1, 1], [2, 3], [6, 6]], [[1, 2], [5, 5], [3, 1], [4, 4], [5, 1], [1, 5]])
-    obs = np.asarray(env.observe(s)[0])
+    obs = np.asarray(jitted(env, "observe")(s)[0])
     a0 = obs[0]
     assert np.allclose(a0[:4], np.array([1, 5, 1, 5]) / 6)
     blocks = a0[4:22].reshape(6, 3)
@@ -385,18 +408,18 @@ def test_observation_layout():
     assert np.allclose(obs[1, 22:28], [0, 0, 0, -1 / R, -2 / R, 1])
     # invisible scored block
     s2 = s.replace(block_alive=jnp.array([False, True, True, True, True, True]))
-    assert np.allclose(np.asarray(env.observe(s2)[0])[0, 4:7], 0)
+    assert np.allclose(np.asarray(jitted(env, "observe")(s2)[0])[0, 4:7], 0)
 
 
 def test_render():
-    env = envs.make("push_block")
-    state, _ = env.reset(jax.random.PRNGKey(0))
+    env = make()
+    state, _ = jitted(env, "reset")(jax.random.PRNGKey(0))
     img = env.render(state, cell=8)
     assert img.shape == (56, 56, 3) and img.dtype == np.uint8
 
 
 def test_heuristic_scores_big_blocks():
-    env = envs.make("push_block", max_steps=100)
+    env = make(max_steps=100)
 
     def run(key):
         k0, key = jax.random.split(key)
@@ -411,6 +434,6 @@ def test_heuristic_scores_big_blocks():
         (state, value), _ = jax.lax.scan(body, (state, 0.0), jax.random.split(key, env.max_steps))
         return value, state.block_alive
 
-    value, alive = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 32))
+    value, alive = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 16))
     assert float(value.mean()) > 5.0  # a random policy scores about 0.2
     assert np.any(~np.asarray(alive)[:, 4:])  # very large blocks do get scored

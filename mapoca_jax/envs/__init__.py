@@ -4,9 +4,11 @@
 :mod:`mapoca_jax.envs.core` for the API every environment follows.
 """
 
-from mapoca_jax.envs import baton_pass  # noqa: F401  (registers its task)
-from mapoca_jax.envs import dungeon_escape  # noqa: F401  (registers its tasks)
-from mapoca_jax.envs import push_block  # noqa: F401  (registers its task)
+from mapoca_jax.envs import (
+    baton_pass,  # noqa: F401  (registers its task)
+    dungeon_escape,  # noqa: F401  (registers its tasks)
+    push_block,  # noqa: F401  (registers its task)
+)
 from mapoca_jax.envs.core import Env, TimeStep, Transition, default_params, make, names, register
 
 __all__ = ["Env", "TimeStep", "Transition", "default_params", "make", "names", "register"]

@@ -68,16 +68,22 @@ rotate left/right, strafe left/right) steer a body with a heading; on a grid
 without headings the four moves are forward/back/strafe and rotation is not needed.
 All agents are live for the whole episode (no creation or destruction).
 
+Info (per step): ``success`` (1 at the step that clears the arena), ``blocks_scored``
+and ``value_scored`` (blocks, and their value, scored at this step). Per-step group
+reward lies in ``[-p, V - p]`` with ``p = time_penalty / max_steps`` and ``V`` the
+total value (12); an episode's return in ``[-time_penalty, V - p]``.
+
 Parameters (``envs.make("push_block", **overrides)``)
     num_agents (3), num_small (2), num_large (2), num_very_large (2), size (7),
     view_radius (3), time_penalty (0.5), max_steps (100; the original's 5000 physics
     steps, i.e. 1000 decisions in a far larger room).
 
-Reference figures (defaults, first episode of 2048 envs, one window of
-``max_steps``): a uniformly random policy returns -0.32 on average (it scores 0.18 of
-the 12 available and never clears the arena); the scripted :func:`heuristic_actions`
-(full state, shortest paths, one push at a time) returns 8.5 and clears the arena
-in 50% of episodes (9.8 and 74% with ``max_steps=150``).
+Reference figures (defaults; first episode of each of 2048 vmapped envs): a
+uniformly random policy returns -0.31 on average (it scores 0.19 of the 12
+available, about one episode in seven pushes a small block in, none clears the
+arena); the scripted :func:`heuristic_actions` (full state, shortest paths, one
+push at a time) returns 8.5 and clears the arena in 49% of episodes (9.9 and 76%
+with ``max_steps=150``).
 """
 
 from __future__ import annotations
@@ -174,20 +180,21 @@ class PushBlock(core.Env):
         S = p.size
         xs, ys = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
         self._cells = jnp.asarray(np.stack([xs.ravel(), ys.ravel()], -1), jnp.int32)  # [S*S, 2]
-        spawn_block = (xs >= 1) & (xs <= S - 2) & (ys >= 1) & (ys <= S - 3)
-        self._block_spawn = jnp.asarray(spawn_block.ravel())
-        self._agent_spawn = jnp.asarray((ys <= S - 2).ravel())
+        block_spawn = ((xs >= 1) & (xs <= S - 2) & (ys >= 1) & (ys <= S - 3)).ravel()
+        agent_spawn = (ys <= S - 2).ravel()
+        self._block_cells = jnp.asarray(np.flatnonzero(block_spawn), jnp.int32)  # cell ids
+        self._agent_cells = jnp.asarray(np.flatnonzero(agent_spawn), jnp.int32)
 
     # -- reset ---------------------------------------------------------------------
     def _reset(self, key: jax.Array) -> PushBlockState:
         A, K = self.num_agents, self.num_blocks
         k_block, k_agent = jax.random.split(key)
         # Distinct cells: the top-k of uniform scores over the allowed cells.
-        score = jnp.where(self._block_spawn, jax.random.uniform(k_block, self._block_spawn.shape), -1.0)
-        block_idx = jax.lax.top_k(score, K)[1]
-        taken = jnp.zeros(self._agent_spawn.shape, bool).at[block_idx].set(True)
-        score = jnp.where(self._agent_spawn & ~taken, jax.random.uniform(k_agent, taken.shape), -1.0)
-        agent_idx = jax.lax.top_k(score, A)[1]
+        nb, na = self._block_cells.shape[0], self._agent_cells.shape[0]
+        block_idx = self._block_cells[jax.lax.top_k(jax.random.uniform(k_block, (nb,)), K)[1]]
+        taken = jnp.any(self._agent_cells[:, None] == block_idx[None, :], axis=1)
+        score = jnp.where(taken, -1.0, jax.random.uniform(k_agent, (na,)))
+        agent_idx = self._agent_cells[jax.lax.top_k(score, A)[1]]
         return PushBlockState(
             agent_pos=self._cells[agent_idx],
             block_pos=self._cells[block_idx],
