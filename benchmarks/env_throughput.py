@@ -5,14 +5,15 @@ runs ``--steps`` steps of ``num_envs`` vmapped environments under ``lax.scan``
 with uniformly random actions (an action the mask forbids is replaced by the
 lowest allowed one). Every step's observation, rewards and episode end are
 folded into a checksum carried by the scan, so that XLA cannot drop the
-observation as dead code (a learner reads it). Compilation is timed apart; one
-warm-up call is excluded; the figure is ``num_envs * steps / median(seconds)``
-over ``--reps`` calls.
+observation as dead code (a learner reads it). Compilation is timed apart (with
+the extra time of the first call); that warm-up call is excluded; the figure is
+``num_envs * steps / median(seconds)`` over ``--reps`` calls, the programs of one
+row timed in turn within each repetition so that a ratio sees the same load.
 
 ``simple_spread`` is also measured against JaxMARL's ``MPE_simple_spread_v3``
 (its ``step``, auto-reset included) in the same run, at the same batch sizes, with
-the same action sampler and checksum, and reported as a ratio; that column is
-left out when ``jaxmarl`` is not installed.
+the same uniform random actions and checksum, and reported as a ratio; those
+columns are left out when ``jaxmarl`` is not installed.
 
 ``--breakdown`` adds, per environment, the throughput of the same step without
 the auto-reset of ``core.Env.step`` (``_transition`` + observation only), to show
@@ -137,21 +138,40 @@ def jaxmarl_program(num_envs: int, steps: int) -> tuple[Callable, tuple]:
     return jax.jit(run, donate_argnums=(1, 2)), (state, jnp.zeros((num_envs,), jnp.float32))
 
 
-def measure(program: tuple[Callable, tuple], num_envs: int, steps: int, reps: int) -> tuple[float, float]:
-    """``(env-steps per second (median of reps), compile seconds)``."""
-    run, args = program
+def measure(
+    programs: dict[str, tuple[Callable, tuple]], num_envs: int, steps: int, reps: int
+) -> dict[str, tuple[float, float]]:
+    """``{name: (env-steps per second (median of reps), compile seconds)}``; the
+    compile time counts lowering, compiling and what the first call takes beyond a
+    timed one.
+
+    The programs are compiled and warmed up, then timed in turn within each
+    repetition, so that programs compared as a ratio see the same machine load.
+    """
     key = jax.random.PRNGKey(1)
-    t0 = time.perf_counter()
-    compiled = run.lower(key, *args).compile()
-    compile_s = time.perf_counter() - t0
-    args = jax.tree.map(jnp.copy, args)  # the program donates its inputs
-    out = jax.block_until_ready(compiled(key, *args))  # warm-up
-    times = []
-    for r in range(reps):
+    compiled, outs, compile_s, times = {}, {}, {}, {}
+    for name, (run, args) in programs.items():
         t0 = time.perf_counter()
-        out = jax.block_until_ready(compiled(jax.random.fold_in(key, r), *out))
-        times.append(time.perf_counter() - t0)
-    return num_envs * steps / statistics.median(times), compile_s
+        compiled[name] = run.lower(key, *args).compile()
+        compile_s[name] = time.perf_counter() - t0
+        outs[name] = jax.tree.map(jnp.copy, args)  # the program donates its inputs
+        times[name] = []
+    first = {}
+    for name in programs:  # warm-up; XLA:CPU finishes compiling kernels in the first call
+        t0 = time.perf_counter()
+        outs[name] = jax.block_until_ready(compiled[name](key, *outs[name]))
+        first[name] = time.perf_counter() - t0
+    keys = jax.block_until_ready(list(jax.random.split(key, reps)))  # made before any timing
+    for r in range(reps):
+        for name in programs:
+            t0 = time.perf_counter()
+            outs[name] = jax.block_until_ready(compiled[name](keys[r], *outs[name]))
+            times[name].append(time.perf_counter() - t0)
+    result = {}
+    for name in programs:
+        median = statistics.median(times[name])
+        result[name] = (num_envs * steps / median, compile_s[name] + max(first[name] - median, 0.0))
+    return result
 
 
 def _fmt_rate(x: float | None) -> str:
@@ -191,14 +211,20 @@ def main(argv: list[str] | None = None) -> str:
     for name in names:
         env = envs.make(name)
         for B in args.num_envs:
-            rate, comp = measure(ours_program(env, B, args.steps), B, args.steps, args.reps)
+            programs = {"ours": ours_program(env, B, args.steps)}
+            if args.breakdown:
+                programs["no_reset"] = ours_program(env, B, args.steps, _no_reset_step(env))
+            if have_jaxmarl and name == "simple_spread":
+                programs["jaxmarl"] = jaxmarl_program(B, args.steps)
+            res = measure(programs, B, args.steps, args.reps)
+            rate, comp = res["ours"]
             row = [name, str(B), _fmt_rate(rate), f"{comp:.2f}"]
             if args.breakdown:
-                fast, _ = measure(ours_program(env, B, args.steps, _no_reset_step(env)), B, args.steps, args.reps)
+                fast = res["no_reset"][0]
                 row += [_fmt_rate(fast), f"{1 - rate / fast:.0%}"]
             if have_jaxmarl:
-                if name == "simple_spread":
-                    theirs, their_comp = measure(jaxmarl_program(B, args.steps), B, args.steps, args.reps)
+                if "jaxmarl" in res:
+                    theirs, their_comp = res["jaxmarl"]
                     row += [_fmt_rate(theirs), f"{their_comp:.2f}", f"{rate / theirs:.2f}x"]
                 else:
                     row += ["–", "–", "–"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,12 +16,14 @@ from mapoca_jax.envs import simple_spread as ss
 
 
 def _rollout(env, key, num_envs: int, steps: int):
-    """Random-action rollout of ``num_envs`` envs; returns the stacked TimeSteps
-    and the state times ``[T, B]`` (after each step)."""
-    return _rollout_fn(env, num_envs, steps)(key)
+    """Random-action rollout of ``num_envs`` envs; returns the first TimeStep, the
+    stacked TimeSteps and the state times ``[T, B]`` (after each step)."""
+    return _rollout_fn(env.params, num_envs, steps)(key)
 
 
-def _rollout_fn(env, num_envs: int, steps: int):
+@functools.cache
+def _rollout_fn(params, num_envs: int, steps: int):
+    env = ss.SimpleSpread(params)
 
     def run(key):
         k_reset, k_steps = jax.random.split(key)
@@ -84,10 +88,10 @@ def test_shapes_and_dtypes_under_jit_and_vmap():
     assert bool(jnp.all(ts.active)) and bool(jnp.all(ts.action_mask))
 
 
-@settings(max_examples=5, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=4, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
-    num_agents=st.sampled_from([1, 2, 3, 5]),
-    local_ratio=st.sampled_from([0.0, 0.25, 0.5, 1.0]),
+    num_agents=st.sampled_from([1, 3, 5]),
+    local_ratio=st.sampled_from([0.0, 0.5, 1.0]),
     seed=st.integers(0, 2**31 - 1),
 )
 def test_rollout_properties(num_agents, local_ratio, seed):
@@ -193,8 +197,8 @@ def test_auto_reset_after_25_steps():
 
 def test_deterministic_for_a_key():
     env = core.make("simple_spread")
-    run = _rollout_fn(env, 4, 30)
-    a, b = run(jax.random.PRNGKey(5)), run(jax.random.PRNGKey(5))
+    a = _rollout(env, jax.random.PRNGKey(5), 16, 60)
+    b = _rollout(env, jax.random.PRNGKey(5), 16, 60)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

@@ -111,7 +111,7 @@ def test_episodes_match(n):
     """25-step episodes from the same key and actions; JaxMARL's 26th step is not
     compared (ours has already truncated and reset by then)."""
     ours, theirs = _envs(n)
-    batch, horizon = 512, ours.max_steps
+    batch, horizon = 1024, ours.max_steps
 
     def episode(key):
         k_reset, k_act, k_steps = jax.random.split(key, 3)
@@ -129,18 +129,19 @@ def test_episodes_match(n):
             # step; the true last state is compared through final_obs.
             return (st2, state2), out + (state2.agent_pos, state2.agent_vel, ts.truncated, ts.terminated)
 
-        _, outs = jax.lax.scan(body, (st, state), (jax.random.split(k_steps, horizon), actions))
-        return outs
+        (st, _), outs = jax.lax.scan(body, (st, state), (jax.random.split(k_steps, horizon), actions))
+        done26 = _their_step(theirs, k_steps, st, actions[0])[3]
+        return outs + (done26,)
 
     outs = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(11), batch))
-    pos, vel, obs, rew, done, final_obs, reward, group, our_pos, our_vel, truncated, terminated = outs
+    pos, vel, obs, rew, done, final_obs, reward, group, our_pos, our_vel, truncated, terminated, done26 = outs
     _close(final_obs, obs, "obs over the episode")
     _close(reward + group[..., None], rew, "rewards over the episode")
     _close(our_pos[:, :-1], pos[:, :-1], "positions before the last step")
     _close(our_vel[:, :-1], vel[:, :-1], "velocities before the last step")
     _close(final_obs[:, :, :, 2:4], pos, "positions at every step (obs)")
     _close(final_obs[:, :, :, 0:2], vel, "velocities at every step (obs)")
-    assert not bool(jnp.any(done)), "JaxMARL ends after 26 steps, never within 25"
+    assert not bool(jnp.any(done)) and bool(jnp.all(done26)), "JaxMARL ends after 26 steps"
     assert not bool(jnp.any(terminated))
     np.testing.assert_array_equal(np.asarray(truncated).any(0), np.arange(horizon) == horizon - 1)
     assert bool(jnp.all(truncated[:, -1]))

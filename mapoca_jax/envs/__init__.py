@@ -8,6 +8,7 @@ from mapoca_jax.envs import (
     baton_pass,  # noqa: F401  (registers its task)
     dungeon_escape,  # noqa: F401  (registers its tasks)
     push_block,  # noqa: F401  (registers its task)
+    simple_spread,  # noqa: F401  (registers its task)
 )
 from mapoca_jax.envs.core import Env, TimeStep, Transition, default_params, make, names, register
 

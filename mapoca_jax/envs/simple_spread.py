@@ -35,7 +35,7 @@ Rewards (computed on the state after the step)
     shared part ``N`` times as ``sum_i r_i`` would.
     Bounds: ``reward[i]`` is a multiple of ``-local_ratio`` in ``[-local_ratio
     (N - 1), 0]``; ``group_reward`` is in ``[-(1 - local_ratio) L D, 0]`` with
-    ``D = 2 sqrt(2) + 2 max_steps dt v_max`` the largest agent-landmark distance an
+    ``D = 2 sqrt(2) + max_steps dt v_max`` the largest agent-landmark distance an
     episode can reach and ``v_max = (5 + (N - 1) 100 (0.3 + k log 2)) dt /
     damping`` the largest speed (:func:`reward_bounds` computes them).
 
@@ -122,9 +122,7 @@ class SpreadParams:
     def validate(self) -> None:
         core.require(self.num_agents >= 1, f"num_agents must be >= 1, got {self.num_agents}")
         core.require(self.num_landmarks >= 0, f"num_landmarks must be >= 0, got {self.num_landmarks}")
-        core.require(
-            0.0 <= self.local_ratio <= 1.0, f"local_ratio must be in [0, 1], got {self.local_ratio}"
-        )
+        core.require(0.0 <= self.local_ratio <= 1.0, f"local_ratio must be in [0, 1], got {self.local_ratio}")
         core.require(self.cover_radius > 0.0, f"cover_radius must be > 0, got {self.cover_radius}")
         core.require(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
 
@@ -144,7 +142,7 @@ def reward_bounds(params: SpreadParams) -> tuple[float, float]:
     n_land = params.num_landmarks or n
     max_penetration = 2 * AGENT_RADIUS + CONTACT_MARGIN * math.log(2.0)
     v_max = (ACCEL + (n - 1) * CONTACT_FORCE * max_penetration) * DT / DAMPING
-    reach = 2.0 * math.sqrt(2.0) + 2.0 * params.max_steps * DT * v_max
+    reach = 2.0 * math.sqrt(2.0) + params.max_steps * DT * v_max
     return -(1.0 - params.local_ratio) * n_land * reach, -params.local_ratio * (n - 1)
 
 
@@ -173,39 +171,34 @@ class SimpleSpread(core.Env):
         )
 
     # -- one step ------------------------------------------------------------------
-    def _pairs(self, pos: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-        """``(delta [N, N, 2], dist [N, N], off_diagonal [N, N])`` with
-        ``delta[i, j] = p_i - p_j``; the diagonal of ``dist`` is set to 1."""
-        n = self.num_agents
-        delta = pos[:, None, :] - pos[None, :, :]
-        off = ~np.eye(n, dtype=bool)
-        dist = jnp.sqrt(jnp.sum(jnp.square(delta), axis=-1))
-        return delta, jnp.where(off, dist, 1.0), off
-
     def _transition(self, key: jax.Array, s: SpreadState, actions: jax.Array) -> core.Transition:
         del key  # the world is deterministic
         p = self.params
-        # 1.-2. forces
-        force = _move(actions) * ACCEL
-        delta, dist, off = self._pairs(s.agent_pos)
         k = CONTACT_MARGIN
+        # 1.-2. forces: action, then contact from each other agent over the N (N - 1)
+        # ordered pairs i != j. The dynamics are written as JaxMARL writes them
+        # (|delta| as a sum of squares over the last axis, the same order of
+        # operations) so that XLA rounds them the same way and free-running
+        # episodes stay within float32 rounding of the reference instead of
+        # drifting apart through the stiff contacts.
+        delta = _off_diagonal(s.agent_pos[:, None, :] - s.agent_pos[None, :, :])  # [N, N-1, 2]: p_i - p_j
+        dist = jnp.sqrt(jnp.sum(jnp.square(delta), axis=-1))
         penetration = jnp.logaddexp(0.0, -(dist - 2 * AGENT_RADIUS) / k) * k
-        # JaxMARL's order of operations, so that the terms agree to the last bit.
         pair = CONTACT_FORCE * delta / dist[..., None] * penetration[..., None]
-        force = force + jnp.sum(jnp.where(off[..., None], pair, 0.0), axis=1)
+        force = _move(actions) * ACCEL + jnp.sum(pair, axis=1)
         # 3. integration (position with the old velocity, as JaxMARL)
         pos = s.agent_pos + s.agent_vel * DT
         vel = s.agent_vel * (1.0 - DAMPING) + force / MASS * DT
         s = s.replace(agent_pos=pos, agent_vel=vel, time=s.time + 1)
-        # rewards on the new state
-        _, dist, off = self._pairs(pos)
-        collide = off & (dist < 2 * AGENT_RADIUS)
+        # rewards on the new state (x and y apart: cheaper, and nothing feeds back)
+        x, y = pos[:, 0], pos[:, 1]
+        dx = _off_diagonal(x[:, None] - x[None, :])  # [N, N-1]
+        dy = _off_diagonal(y[:, None] - y[None, :])
+        collide = jnp.sqrt(dx * dx + dy * dy) < 2 * AGENT_RADIUS
         local = -jnp.sum(collide, axis=1).astype(jnp.float32)  # [N]
-        to_landmark = jnp.sqrt(
-            jnp.sum(jnp.square(pos[:, None, :] - s.landmark_pos[None, :, :]), axis=-1)
-        )  # [N, L]
-        nearest = jnp.min(to_landmark, axis=0)  # [L]
-        global_part = -jnp.sum(nearest)
+        lx = x[:, None] - s.landmark_pos[None, :, 0]  # [N, L]
+        ly = y[:, None] - s.landmark_pos[None, :, 1]
+        nearest = jnp.min(jnp.sqrt(lx * lx + ly * ly), axis=0)  # [L]
         covered = nearest < p.cover_radius
         info = {
             "success": jnp.all(covered).astype(jnp.float32),
@@ -215,7 +208,7 @@ class SimpleSpread(core.Env):
         return core.Transition(
             state=s,
             reward=p.local_ratio * local,
-            group_reward=(1.0 - p.local_ratio) * global_part,
+            group_reward=(1.0 - p.local_ratio) * -jnp.sum(nearest),
             terminated=jnp.zeros((), bool),
             truncated=jnp.zeros((), bool),
             info=info,
