@@ -406,21 +406,37 @@ def build_parser() -> argparse.ArgumentParser:
     helps = {
         "env": f"environment: {', '.join(envs.names())}",
         "algo": f"algorithm: {', '.join(algos.names())}",
-        "total_steps": "environment steps in all",
-        "num_steps": "rollout length per update",
-        "log_every": "updates between metric fetches (one metrics row per update)",
+        "seed": "seed of every random draw of the run",
+        "total_steps": "environment steps (group transitions) in all",
+        "num_envs": "environments run side by side (vmapped)",
+        "num_steps": "rollout length per update; batch = num_envs * num_steps",
+        "num_epochs": "passes over each batch",
+        "num_minibatches": "minibatches per epoch (must divide the batch)",
+        "learning_rate": "Adam step size (constant)",
+        "ent_coef": "entropy bonus coefficient",
+        "clip_eps": "PPO ratio clip range",
+        "gamma": "discount factor",
+        "gae_lambda": "lambda of the lambda-returns",
+        "vf_coef": "weight of the critic loss",
         "max_grad_norm": "global gradient-norm clip (0: off)",
+        "hidden": "width of every hidden layer (actor and critic)",
+        "layers": "hidden layers of the actor and of the critic body",
+        "heads": "attention heads (must divide hidden)",
+        "prng_impl": f"PRNG implementation: {', '.join(PRNG_IMPLS)}",
+        "log_every": "updates between metric fetches (one metrics row per update)",
     }
     for field in dataclasses.fields(TrainConfig):
         if field.name == "env_kwargs":
             continue
         flag = "--" + field.name.replace("_", "-")
         default = getattr(defaults, field.name)
-        parser.add_argument(flag, type=type(default), default=default, help=helps.get(field.name, " "))
+        parser.add_argument(flag, type=type(default), default=default, help=helps[field.name])
     parser.add_argument(
         "--env-kw", nargs="*", default=[], metavar="KEY=VALUE", help="environment parameters, e.g. size=9"
     )
-    parser.add_argument("--out", default=None, help="run folder (default: runs/ENV-ALGO-sSEED-TIME)")
+    parser.add_argument(
+        "--out", default=argparse.SUPPRESS, help="run folder (default: runs/ENV-ALGO-sSEED-TIME)"
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
@@ -541,7 +557,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = args.out or os.path.join("runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}")
+    out = getattr(args, "out", None) or os.path.join(
+        "runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}"
+    )
     if os.path.exists(os.path.join(out, "metrics.csv")):
         parser.exit(2, f"{parser.prog}: error: run folder {out} already holds a run; choose another --out\n")
     run(config, out, quiet=args.quiet)

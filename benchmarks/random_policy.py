@@ -1,0 +1,79 @@
+"""Return and success of a uniformly random policy on every environment.
+
+    python benchmarks/random_policy.py [--num-envs 2048] [--out table.md]
+
+Each of ``--num-envs`` vmapped environments plays its first complete episode with
+uniformly random available actions; the table gives the mean team return
+(``group_reward + sum of individual rewards``) with a 95% interval, the success
+rate and the mean episode length, beside each environment's sizes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mapoca_jax import envs
+
+
+def first_episodes(env: envs.Env, key: jax.Array, num_envs: int) -> dict[str, np.ndarray]:
+    """Return, success and length of each environment's first episode ``[num_envs]``."""
+
+    def run(key):
+        state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
+        zeros = jnp.zeros((num_envs,), jnp.float32)
+        carry = (state, ts, zeros, zeros, zeros, jnp.zeros((num_envs,), bool))
+
+        def body(carry, k):
+            state, ts, ret, success, length, finished = carry
+            ka, ks = jax.random.split(k)
+            actions = jax.random.categorical(ka, jnp.where(ts.action_mask, 0.0, -1e9))
+            state, ts = jax.vmap(env.step)(jax.random.split(ks, num_envs), state, actions)
+            live = ~finished
+            ret = ret + live * (ts.group_reward + ts.reward.sum(-1))
+            success = success + live * ts.info["success"]
+            length = length + live
+            return (state, ts, ret, success, length, finished | ts.done), None
+
+        (_, _, ret, success, length, finished), _ = jax.lax.scan(
+            body, carry, jax.random.split(key, env.max_steps)
+        )
+        return {"return": ret, "success": success, "length": length, "finished": finished}
+
+    return jax.device_get(jax.jit(run)(key))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--num-envs", type=int, default=2048)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out")
+    args = p.parse_args(argv)
+    lines = [
+        "| env | A | obs | actions | episode length limit | random return (95% CI) | random success | "
+        "random mean length |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name in envs.names():
+        env = envs.make(name)
+        r = first_episodes(env, jax.random.PRNGKey(args.seed), args.num_envs)
+        assert r["finished"].all()
+        half = 1.96 * r["return"].std(ddof=1) / math.sqrt(args.num_envs)
+        lines.append(
+            f"| {name} | {env.num_agents} | {env.obs_dim} | {env.num_actions} | {env.max_steps} | "
+            f"{r['return'].mean():.3f} ± {half:.3f} | {r['success'].mean():.3f} | {r['length'].mean():.1f} |"
+        )
+        print(lines[-1], flush=True)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write("\n".join(lines) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
