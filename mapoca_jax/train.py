@@ -152,6 +152,7 @@ class RunnerState:
     key: jax.Array
     episode_return: jax.Array  # [B] running team return of the current episodes
     episode_length: jax.Array  # [B]
+    episode_info: dict[str, jax.Array]  # [B] each: info summed over the current episodes
     update: jax.Array  # [] int32
 
 
@@ -225,6 +226,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             key=key,
             episode_return=jnp.zeros((B,), jnp.float32),
             episode_length=jnp.zeros((B,), jnp.int32),
+            episode_info={k: jnp.zeros((B,), jnp.float32) for k in env.info_keys},
             update=jnp.zeros((), jnp.int32),
         )
 
@@ -252,15 +254,18 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 next_active=ts.final_active,
                 critic=critic_out,
             )
-            # Episode statistics, reduced to scalars at once (nothing piles up).
+            # Episode statistics, reduced to scalars at once (nothing piles up):
+            # sums over the episodes that ended at this step.
             done = ts.done
             episode_return = rs.episode_return + ts.group_reward + jnp.sum(ts.reward, axis=-1)
             episode_length = rs.episode_length + 1
+            episode_info = {k: rs.episode_info[k] + v for k, v in ts.info.items()}
+            ended = lambda x: jnp.sum(jnp.where(done, x, 0))
             stats = {
                 "episodes": jnp.sum(done),
-                "return_sum": jnp.sum(jnp.where(done, episode_return, 0.0)),
-                "length_sum": jnp.sum(jnp.where(done, episode_length, 0)),
-                **{f"{k}_sum": jnp.sum(v) for k, v in ts.info.items()},
+                "return_sum": ended(episode_return),
+                "length_sum": ended(episode_length),
+                **{f"{k}_sum": ended(v) for k, v in episode_info.items()},
             }
             rs = rs.replace(
                 env_state=env_state,
@@ -270,6 +275,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 key=key,
                 episode_return=jnp.where(done, 0.0, episode_return),
                 episode_length=jnp.where(done, 0, episode_length),
+                episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
             )
             return rs, (transition, stats)
 

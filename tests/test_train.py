@@ -125,3 +125,17 @@ def test_short_mapoca_run_beats_a_random_policy_on_dungeon_escape():
     random_rate = _random_policy_success("dungeon_escape")
     assert random_rate < 0.05
     assert trained > max(4 * random_rate, 0.1), (trained, random_rate)
+
+
+def test_episode_statistics_count_whole_episodes():
+    """Per-episode figures are sums over whole episodes that ended, so the mean
+    success rate lies in [0, 1] and info of steps in unfinished episodes waits."""
+    config = TrainConfig(**{**TINY, "total_steps": 4096})
+    _, m = jax.jit(make_train(config))(jax.random.PRNGKey(1))
+    m = jax.device_get(m)
+    episodes = m["episodes"].sum()
+    assert episodes > 0
+    assert 0.0 <= m["success_sum"].sum() / episodes <= 1.0
+    assert m["sacrifices_sum"].sum() / episodes <= 1.0  # one key dragon per episode
+    mean_length = m["length_sum"].sum() / episodes
+    assert 1.0 <= mean_length <= envs.make("dungeon_escape").max_steps
