@@ -197,3 +197,36 @@ class POCACritic(nn.Module):
         attended = self.attention.counterfactual(g, f, active)  # [..., A (set), A, H]
         set_mask = jnp.broadcast_to(active[..., None, :], active.shape + active.shape[-1:])
         return value, self._readout(attended, set_mask)  # [..., A]
+
+
+# -- building blocks of the baselines' critics ----------------------------------------
+
+
+def absorbing_state(obs: jax.Array, active: jax.Array) -> jax.Array:
+    """The fixed-size input of an absorbing-state critic: every slot is present.
+
+    ``obs [..., A, D]``, ``active [..., A]`` -> ``[..., A, D + 1]``: a live slot is
+    ``[o^i, 0]``, a dead or absent slot the absorbing state ``[0, ..., 0, 1]`` (zero
+    observation plus a "dead" flag), whatever its observation held. Nothing is
+    masked downstream: the critic sees dead slots as entities like any other."""
+    live = active[..., None]
+    return jnp.concatenate([jnp.where(live, obs, 0.0), (~live).astype(obs.dtype)], axis=-1)
+
+
+def flatten_agents(x: jax.Array) -> jax.Array:
+    """``[..., A, F] -> [..., A * F]``: the concatenation of every slot's features."""
+    return x.reshape(x.shape[:-2] + (x.shape[-2] * x.shape[-1],))
+
+
+class ValueMLP(nn.Module):
+    """A scalar head on an MLP: ``x [..., F] -> [...]`` (Swish, Kaiming init).
+
+    The baselines' value functions: on an agent's own observation (IPPO), on the
+    concatenated absorbing-state observations (MAPPO, COMA's state value)."""
+
+    hidden: int = 64
+    layers: int = 2
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return nn.Dense(1, kernel_init=kaiming)(MLP([self.hidden] * self.layers)(x))[..., 0]

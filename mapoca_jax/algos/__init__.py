@@ -2,16 +2,26 @@
 
 ``make(name, env, config)`` returns a :class:`common.Algorithm` for the shared
 trainer; ``names()`` lists the choices.
+
+Each algorithm is one module with its critic, targets and loss (equations in
+its docstring): ``mapoca``, ``mapoca_absorbing`` (``absorbing.py``), ``coma``,
+``ippo``, ``mappo``. The interface is :class:`common.Algorithm`.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from mapoca_jax.algos import common, mapoca
+from mapoca_jax.algos import absorbing, coma, common, ippo, mapoca, mappo
 
 _MAKERS = {
     "mapoca": lambda env, c: mapoca.make(env.num_actions, env.num_agents, c.hidden, c.layers, c.heads),
+    "mapoca_absorbing": lambda env, c: absorbing.make(
+        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads
+    ),
+    "coma": lambda env, c: coma.make(env.num_actions, c.hidden, c.layers),
+    "ippo": lambda env, c: ippo.make(c.hidden, c.layers),
+    "mappo": lambda env, c: mappo.make(c.hidden, c.layers),
 }
 
 

@@ -137,12 +137,15 @@ class Algorithm(NamedTuple):
     """What an algorithm supplies to the shared trainer (all pure functions).
 
     ``init(key, obs [A, D], actions [A], active [A]) -> critic_params``
-    ``rollout(critic_params, obs, actions, active, next_obs, next_active) -> dict``
+    ``rollout(critic_params, obs, actions, active, next_obs, next_active, policy) -> dict``
         evaluated once per rollout step on ``[B, ...]`` batches with the parameters
-        that act; becomes ``Trajectory.critic``.
-    ``targets(traj, hparams) -> (targets dict, advantage [T, B, A])``
+        that act; ``policy [B, A, U]`` holds the acting policy's action
+        probabilities (COMA's baseline needs them). Becomes ``Trajectory.critic``.
+    ``targets(traj, hparams, critic_params) -> (targets dict, advantage [T, B, A], critic_params)``
         returns/targets for the critic loss and the per-agent advantage before
-        normalisation.
+        normalisation; the critic parameters come back with any statistics that
+        are set rather than learned refreshed (MAPPO's value normaliser; losses see
+        those only through ``stop_gradient``).
     ``critic_loss(critic_params, batch, targets, hparams) -> (loss, metrics)``
         on a minibatch of flattened env-steps ``[M, ...]``.
     """

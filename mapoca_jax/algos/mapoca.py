@@ -40,13 +40,14 @@ def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int
     def init(key, obs, actions, active):
         return critic.init(key, obs, actions, active)
 
-    def rollout(params, obs, actions, active, next_obs, next_active):
-        """``[B, ...]`` -> value ``[B]``, baseline ``[B, A]``, next_value ``[B]``."""
+    def rollout(params, obs, actions, active, next_obs, next_active, policy=None):
+        """``[B, ...]`` -> value ``[B]``, baseline ``[B, A]``, next_value ``[B]``
+        (the acting policy is not needed)."""
         value, baseline = critic.apply(params, obs, actions, active)
         next_value = critic.apply(params, next_obs, next_active, method=POCACritic.value)
         return {"value": value, "baseline": baseline, "next_value": next_value}
 
-    def targets(traj: common.Trajectory, hp: common.HParams):
+    def targets(traj: common.Trajectory, hp: common.HParams, params=None):
         group_return = common.lambda_returns(
             traj.team_reward,
             traj.critic["next_value"],
@@ -56,7 +57,7 @@ def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int
             hp.gae_lambda,
         )  # [T, B]
         advantage = group_return[..., None] - traj.critic["baseline"]  # [T, B, A]
-        return {"group_return": group_return}, advantage
+        return {"group_return": group_return}, advantage, params
 
     def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
         value, baseline = critic.apply(params, batch.obs, batch.action, batch.active)

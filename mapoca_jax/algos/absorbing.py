@@ -1,0 +1,64 @@
+"""MA-POCA with absorbing states: the ablation that isolates the paper's claim.
+
+The same POCA critic, targets and losses as :mod:`mapoca`, but the critic is fed
+a fixed-size input in which every slot is present and nothing is masked. A dead or
+absent slot ``i`` enters as the absorbing state (zero observation plus a "dead"
+flag) with the no-op action 0::
+
+    x^i_t = [o^i_t, 0]  if active[t, i]  else  [0, ..., 0, 1]
+    V_t   = V({x^i_t : all i})                       (mask all true)
+    b^j_t = b({x^j_t} + {(x^i_t, a^i_t) : i != j})   (a^i_t = 0 for dead i)
+
+Everything else is MA-POCA's: the group lambda-return ``G_t`` bootstrapped from
+``V`` of the true next observation (also in absorbing form), the advantage
+``A^j_t = G_t - b^j_t`` for live ``(t, j)`` and::
+
+    L_critic = vf_coef * (mean_t (G_t - V_t)^2 + 0.5 * mean_{t,j live} (G_t - b^j_t)^2)
+
+The baseline loss is still averaged over live ``(t, j)`` only: the baselines of
+dead slots are never used, so training them would change the critic's objective
+as well as its input, and the comparison would no longer isolate the input.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from mapoca_jax.algos import common, mapoca
+from mapoca_jax.networks import POCACritic, absorbing_state
+
+
+def absorbing_inputs(obs, actions, active):
+    """``(obs [..., A, D], actions [..., A], active [..., A])`` -> the critic's
+    unmasked view ``(x [..., A, D + 1], actions with 0 in dead slots, all-true mask)``."""
+    return absorbing_state(obs, active), jnp.where(active, actions, 0), jnp.ones_like(active)
+
+
+def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int) -> common.Algorithm:
+    inner = mapoca.make(num_actions, max_agents, hidden, layers, heads)
+    critic = POCACritic(
+        num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads
+    )
+
+    def init(key, obs, actions, active):
+        return inner.init(key, *absorbing_inputs(obs, actions, active))
+
+    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+        """MA-POCA's rollout on the absorbing inputs: value, baseline, next_value."""
+        x, a, every = absorbing_inputs(obs, actions, active)
+        next_x, _, next_every = absorbing_inputs(next_obs, actions, next_active)
+        return inner.rollout(params, x, a, every, next_x, next_every)
+
+    def targets(traj: common.Trajectory, hp: common.HParams, params):
+        tgt, advantage, _ = inner.targets(traj, hp)  # reads only rewards, episode ends and the critic outputs
+        return tgt, advantage, params
+
+    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+        value, baseline = critic.apply(params, *absorbing_inputs(batch.obs, batch.action, batch.active))
+        G = tgt["group_return"]
+        value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
+        baseline_loss = common.masked_mean(jnp.square(G[..., None] - baseline), batch.active)
+        loss = hp.vf_coef * (value_loss + 0.5 * baseline_loss)
+        return loss, {"value_loss": value_loss, "baseline_loss": baseline_loss}
+
+    return common.Algorithm("mapoca_absorbing", init, rollout, targets, critic_loss)

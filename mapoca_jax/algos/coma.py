@@ -1,0 +1,126 @@
+"""COMA: a centralised Q critic with counterfactual baselines over absorbing states.
+
+Counterfactual multi-agent policy gradients (Foerster et al. 2018) as the paper
+runs it: the critic and baseline are COMA's, the returns, the PPO-style clipped
+update and every hyperparameter are the ones MA-POCA uses, so that the comparison
+isolates the critic.
+
+Fixed-size input: every slot is present, a dead or absent one as the absorbing
+state (zero observation plus a "dead" flag) with the no-op action 0::
+
+    x^i_t = [o^i_t, 0] if active[t, i] else [0, ..., 0, 1],    s_t = [x^1_t, ..., x^A_t]
+
+Q critic: for agent ``j`` one pass gives the value of every own action ``a'``
+with the other agents' actions fixed::
+
+    Q^j_t(a') = Q(s_t, o^j_t, onehot(a^{-j}_t), onehot(j))[a']
+
+where ``onehot(a^{-j})`` is the joint one-hot action with agent j's block zeroed.
+Counterfactual baseline and advantage of a live agent ``j``, with the acting
+policy's probabilities (both constants for the actor)::
+
+    b^j_t = sum_a' pi(a' | o^j_t) Q^j_t(a'),     A^j_t = Q^j_t(a^j_t) - b^j_t
+
+Returns: the group lambda-return of :mod:`mapoca`,
+``G_t = r_t + gamma [(1 - lambda) V(s_{t+1}) + lambda G_{t+1}]``, bootstrapped
+from a state value ``V(s)`` on the same absorbing input (a Q critic alone cannot
+bootstrap a truncated episode or a segment's end: the next actions are not
+taken). ``G_t`` is a lambda-return estimate of both ``V(s_t)`` and of the joint
+``Q(s_t, a_t)``, so both regress on it::
+
+    L_critic = vf_coef * (mean_t (G_t - V(s_t))^2 + 0.5 * mean_{t,j live} (G_t - Q^j_t(a^j_t))^2)
+
+with MA-POCA's weights (``0.5 (L_V + 0.5 L_Q)`` by default). pymarl's COMA uses
+TD(lambda) targets from a target critic instead; there is no target network here.
+"""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from mapoca_jax.algos import common
+from mapoca_jax.networks import MLP, ValueMLP, absorbing_state, flatten_agents, kaiming
+
+
+class COMACritic(nn.Module):
+    """``obs [..., A, D]``, ``actions [..., A]``, ``active [..., A]`` ->
+    ``Q [..., A, U]`` (row ``j``: agent j's actions, the others' fixed)."""
+
+    num_actions: int
+    hidden: int = 64
+    layers: int = 2
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, actions: jax.Array, active: jax.Array) -> jax.Array:
+        A, U = obs.shape[-2], self.num_actions
+        lead = obs.shape[:-2]
+        state = flatten_agents(absorbing_state(obs, active))  # [..., A (D + 1)]
+        joint = jax.nn.one_hot(jnp.where(active, actions, 0), U, dtype=obs.dtype)  # [..., A, U]
+        eye = jnp.eye(A, dtype=bool)
+        others = jnp.where(eye[:, :, None], 0.0, joint[..., None, :, :])  # [..., A (j), A (i), U]
+        features = jnp.concatenate(
+            [
+                jnp.broadcast_to(state[..., None, :], lead + (A, state.shape[-1])),
+                jnp.where(active[..., None], obs, 0.0),  # agent j's own observation
+                flatten_agents(others),
+                jnp.broadcast_to(eye.astype(obs.dtype), lead + (A, A)),  # agent id
+            ],
+            axis=-1,
+        )
+        return nn.Dense(U, kernel_init=kaiming)(MLP([self.hidden] * self.layers)(features))
+
+
+def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
+    """``b^j = sum_a' pi(a'|o^j) Q^j(a')``: ``q, policy [..., A, U]`` -> ``[..., A]``."""
+    return jnp.sum(policy * q, axis=-1)
+
+
+def make(num_actions: int, hidden: int, layers: int) -> common.Algorithm:
+    q_critic = COMACritic(num_actions=num_actions, hidden=hidden, layers=layers)
+    v_critic = ValueMLP(hidden=hidden, layers=layers)
+
+    def state(obs, active):
+        return flatten_agents(absorbing_state(obs, active))
+
+    def q_taken(params, obs, actions, active):
+        q = q_critic.apply(params["q"], obs, actions, active)  # [..., A, U]
+        return q, jnp.take_along_axis(q, actions[..., None], axis=-1)[..., 0]
+
+    def init(key, obs, actions, active):
+        kq, kv = jax.random.split(key)
+        return {"q": q_critic.init(kq, obs, actions, active), "v": v_critic.init(kv, state(obs, active))}
+
+    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+        """``[B, ...]`` -> q_taken and baseline ``[B, A]``, value and next_value ``[B]``."""
+        q, taken = q_taken(params, obs, actions, active)
+        return {
+            "q_taken": taken,
+            "baseline": counterfactual_baseline(q, policy),
+            "value": v_critic.apply(params["v"], state(obs, active)),
+            "next_value": v_critic.apply(params["v"], state(next_obs, next_active)),
+        }
+
+    def targets(traj: common.Trajectory, hp: common.HParams, params):
+        group_return = common.lambda_returns(
+            traj.team_reward,
+            traj.critic["next_value"],
+            traj.terminated,
+            traj.done,
+            hp.gamma,
+            hp.gae_lambda,
+        )  # [T, B]
+        advantage = traj.critic["q_taken"] - traj.critic["baseline"]  # [T, B, A]
+        return {"group_return": group_return}, advantage, params
+
+    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+        _, taken = q_taken(params, batch.obs, batch.action, batch.active)  # [M, A]
+        value = v_critic.apply(params["v"], state(batch.obs, batch.active))  # [M]
+        G = tgt["group_return"]
+        value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
+        q_loss = common.masked_mean(jnp.square(G[..., None] - taken), batch.active)
+        loss = hp.vf_coef * (value_loss + 0.5 * q_loss)
+        return loss, {"value_loss": value_loss, "q_loss": q_loss}
+
+    return common.Algorithm("coma", init, rollout, targets, critic_loss)

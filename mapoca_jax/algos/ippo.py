@@ -1,0 +1,68 @@
+"""Independent PPO (the paper's "PPO"): one value per agent on its own observation.
+
+Every agent slot ``j`` is its own learner with a value ``V(o^j)`` (parameters shared
+by all agents, as the actor's are) and its own return. An agent receives the team
+reward ``r_t = group_reward_t + sum_i reward_t^i`` at every step at which it acts;
+its episode ends when the group's does or when it dies, so it gets no posthumous
+credit::
+
+    died^j_t  = active[t, j] and not next_active[t, j]   (the true next observation)
+    term^j_t  = terminated_t or died^j_t                 (bootstrap 0)
+    end^j_t   = terminated_t or truncated_t or died^j_t
+    G^j_t     = r_t + gamma [(1 - lambda) V(o^j_{t+1}) + lambda G^j_{t+1}]
+
+with the bracket 0 where ``term^j_t`` and ``V`` of the agent's final observation
+where it was truncated alive or the segment ends (``common.lambda_returns`` on
+``[T, B, A]``). An agent that appears in a slot mid-episode starts its own return
+there: the recursion never reads the inactive entries before it. The entries of
+inactive slots are computed but masked everywhere. (A slot vacated and refilled
+within one step looks like one agent living on; the environment API cannot tell
+the two apart.)
+
+Advantage and loss, over live ``(t, j)``::
+
+    A^j_t    = G^j_t - V(o^j_t)                         (GAE(lambda))
+    L_critic = vf_coef * mean_{t,j live} (G^j_t - V(o^j_t))^2
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from mapoca_jax.algos import common
+from mapoca_jax.networks import ValueMLP
+
+
+def agent_episode_ends(traj: common.Trajectory) -> tuple:
+    """``(term, end) [T, B, A]``: where each agent's own return stops (see above)."""
+    died = traj.active & ~traj.next_active
+    term = traj.terminated[..., None] | died
+    end = traj.done[..., None] | died
+    return term, end
+
+
+def make(hidden: int, layers: int) -> common.Algorithm:
+    critic = ValueMLP(hidden=hidden, layers=layers)
+
+    def init(key, obs, actions, active):
+        return critic.init(key, obs)
+
+    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+        """``[B, ...]`` -> value and next_value ``[B, A]`` (one per slot)."""
+        return {"value": critic.apply(params, obs), "next_value": critic.apply(params, next_obs)}
+
+    def targets(traj: common.Trajectory, hp: common.HParams, params):
+        reward = jnp.where(traj.active, traj.team_reward[..., None], 0.0)  # [T, B, A]
+        term, end = agent_episode_ends(traj)
+        agent_return = common.lambda_returns(
+            reward, traj.critic["next_value"], term, end, hp.gamma, hp.gae_lambda
+        )  # [T, B, A]
+        advantage = agent_return - traj.critic["value"]
+        return {"agent_return": agent_return}, advantage, params
+
+    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+        value = critic.apply(params, batch.obs)  # [M, A]
+        value_loss = common.masked_mean(jnp.square(tgt["agent_return"] - value), batch.active)
+        return hp.vf_coef * value_loss, {"value_loss": value_loss}
+
+    return common.Algorithm("ippo", init, rollout, targets, critic_loss)

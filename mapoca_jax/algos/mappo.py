@@ -1,0 +1,112 @@
+"""MAPPO: a centralised value on the concatenated absorbing-state observations.
+
+No task here offers a global state, so the value's input is every slot's
+observation in absorbing form, concatenated (MAPPO's choice for MPE)::
+
+    s_t = [x^1_t, ..., x^A_t],   x^i_t = [o^i_t, 0] if active[t, i] else [0, ..., 0, 1]
+
+A dead agent's policy terms are masked out by the trainer ("death masking": the
+policy loss, entropy and advantage normalisation run over live ``(t, j)`` only);
+its slot stays in ``s_t`` as the absorbing state. All agents share the team
+reward and so one value; with the group lambda-return of :mod:`mapoca`,
+``G_t = r_t + gamma [(1 - lambda) V(s_{t+1}) + lambda G_{t+1}]`` (bracket 0 where
+the group terminated, ``V`` of the true final observation where it was truncated
+or the segment ends), the advantage of every live agent is ``A^j_t = G_t - V(s_t)``
+(GAE(lambda)).
+
+Value normalisation (MAPPO's ``ValueNorm``, without PopArt): the network outputs
+``v(s)`` in normalised units, ``V(s) = mu + sigma v(s)``. The statistics are a
+debiased exponential moving average of the mean and mean square of the returns,
+kept in the critic parameters and refreshed once per update, after the returns
+are computed with the old statistics and before the epochs::
+
+    m1 <- beta m1 + (1 - beta) mean_t G_t,   m2 <- beta m2 + (1 - beta) mean_t G_t^2,
+    w  <- beta w + (1 - beta),   mu = m1 / w,   sigma^2 = max(m2 / w - mu^2, 1e-2)
+
+with ``beta = 0.99`` per update (MAPPO updates with 0.99999 every minibatch; the
+runs here are far shorter). Critic loss, over env-steps with a live agent::
+
+    L_critic = vf_coef * mean_t ((G_t - mu) / sigma - v(s_t))^2
+
+(squared error, no value clipping; MAPPO defaults to a Huber loss). The
+``value_loss`` metric is in normalised units.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mapoca_jax.algos import common
+from mapoca_jax.networks import ValueMLP, absorbing_state, flatten_agents
+
+VALUE_NORM_BETA = 0.99
+MIN_VARIANCE = 1e-2
+
+
+def central_state(obs: jax.Array, active: jax.Array) -> jax.Array:
+    """``[..., A, D]``, ``[..., A]`` -> ``s [..., A * (D + 1)]``."""
+    return flatten_agents(absorbing_state(obs, active))
+
+
+def value_norm_init() -> dict[str, jax.Array]:
+    zero = jnp.zeros((), jnp.float32)
+    return {"m1": zero, "m2": zero, "weight": zero}
+
+
+def value_norm_stats(vn: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
+    """``(mu, sigma)``; ``(0, 1)`` before the first update."""
+    w = jnp.maximum(vn["weight"], 1e-5)
+    mu = jnp.where(vn["weight"] > 0, vn["m1"] / w, 0.0)
+    var = jnp.where(vn["weight"] > 0, jnp.maximum(vn["m2"] / w - jnp.square(mu), MIN_VARIANCE), 1.0)
+    return mu, jnp.sqrt(var)
+
+
+def value_norm_update(vn, x: jax.Array, mask: jax.Array, beta: float = VALUE_NORM_BETA):
+    """Fold the masked entries of ``x`` into the moving averages."""
+    mean = common.masked_mean(x, mask)
+    mean_sq = common.masked_mean(jnp.square(x), mask)
+    return {
+        "m1": beta * vn["m1"] + (1.0 - beta) * mean,
+        "m2": beta * vn["m2"] + (1.0 - beta) * mean_sq,
+        "weight": beta * vn["weight"] + (1.0 - beta),
+    }
+
+
+def make(hidden: int, layers: int) -> common.Algorithm:
+    critic = ValueMLP(hidden=hidden, layers=layers)
+
+    def value(params, obs, active):
+        """The value in return units, ``[...]``."""
+        mu, sigma = value_norm_stats(params["value_norm"])
+        return mu + sigma * critic.apply(params["net"], central_state(obs, active))
+
+    def init(key, obs, actions, active):
+        return {"net": critic.init(key, central_state(obs, active)), "value_norm": value_norm_init()}
+
+    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+        """``[B, ...]`` -> value and next_value ``[B]`` (return units)."""
+        return {"value": value(params, obs, active), "next_value": value(params, next_obs, next_active)}
+
+    def targets(traj: common.Trajectory, hp: common.HParams, params):
+        group_return = common.lambda_returns(
+            traj.team_reward,
+            traj.critic["next_value"],
+            traj.terminated,
+            traj.done,
+            hp.gamma,
+            hp.gae_lambda,
+        )  # [T, B]
+        advantage = jnp.broadcast_to((group_return - traj.critic["value"])[..., None], traj.active.shape)
+        any_live = jnp.any(traj.active, axis=-1)
+        params = {**params, "value_norm": value_norm_update(params["value_norm"], group_return, any_live)}
+        return {"group_return": group_return}, advantage, params
+
+    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+        mu, sigma = value_norm_stats(jax.lax.stop_gradient(params["value_norm"]))
+        v = critic.apply(params["net"], central_state(batch.obs, batch.active))  # [M]
+        target = (tgt["group_return"] - mu) / sigma
+        value_loss = common.masked_mean(jnp.square(target - v), jnp.any(batch.active, axis=-1))
+        return hp.vf_coef * value_loss, {"value_loss": value_loss}
+
+    return common.Algorithm("mappo", init, rollout, targets, critic_loss)
