@@ -103,14 +103,7 @@ def make(num_actions: int, hidden: int, layers: int) -> common.Algorithm:
         }
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):
-        group_return = common.lambda_returns(
-            traj.team_reward,
-            traj.critic["next_value"],
-            traj.terminated,
-            traj.done,
-            hp.gamma,
-            hp.gae_lambda,
-        )  # [T, B]
+        group_return = common.group_return(traj, hp)  # [T, B]
         advantage = traj.critic["q_taken"] - traj.critic["baseline"]  # [T, B, A]
         return {"group_return": group_return}, advantage, params
 

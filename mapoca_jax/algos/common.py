@@ -93,6 +93,14 @@ def lambda_returns(
     return returns
 
 
+def group_return(traj: Trajectory, hp: HParams) -> jax.Array:
+    """The group lambda-return ``G_t [T, B]`` of the team reward, bootstrapped from
+    the group value of the true next state, ``traj.critic["next_value"] [T, B]``."""
+    return lambda_returns(
+        traj.team_reward, traj.critic["next_value"], traj.terminated, traj.done, hp.gamma, hp.gae_lambda
+    )
+
+
 def masked_mean(x: jax.Array, mask: jax.Array) -> jax.Array:
     """Mean of ``x`` over the entries where ``mask``; 0 when the mask is empty."""
     mask = mask.astype(x.dtype)

@@ -48,14 +48,7 @@ def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int
         return {"value": value, "baseline": baseline, "next_value": next_value}
 
     def targets(traj: common.Trajectory, hp: common.HParams, params=None):
-        group_return = common.lambda_returns(
-            traj.team_reward,
-            traj.critic["next_value"],
-            traj.terminated,
-            traj.done,
-            hp.gamma,
-            hp.gae_lambda,
-        )  # [T, B]
+        group_return = common.group_return(traj, hp)  # [T, B]
         advantage = group_return[..., None] - traj.critic["baseline"]  # [T, B, A]
         return {"group_return": group_return}, advantage, params
 

@@ -89,14 +89,7 @@ def make(hidden: int, layers: int) -> common.Algorithm:
         return {"value": value(params, obs, active), "next_value": value(params, next_obs, next_active)}
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):
-        group_return = common.lambda_returns(
-            traj.team_reward,
-            traj.critic["next_value"],
-            traj.terminated,
-            traj.done,
-            hp.gamma,
-            hp.gae_lambda,
-        )  # [T, B]
+        group_return = common.group_return(traj, hp)  # [T, B]
         advantage = jnp.broadcast_to((group_return - traj.critic["value"])[..., None], traj.active.shape)
         any_live = jnp.any(traj.active, axis=-1)
         params = {**params, "value_norm": value_norm_update(params["value_norm"], group_return, any_live)}
