@@ -108,9 +108,7 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
-
-# no-op, up, down, left, right as (dx, dy); y grows upwards.
-MOVES = jnp.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], jnp.int32)
+from mapoca_jax.envs.grid import MOVES
 
 
 @dataclasses.dataclass(frozen=True)

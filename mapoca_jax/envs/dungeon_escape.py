@@ -71,9 +71,7 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
-
-# no-op, up, down, left, right as (dx, dy); y grows upwards.
-MOVES = jnp.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], jnp.int32)
+from mapoca_jax.envs.grid import MOVES, wall_distances
 
 
 @dataclasses.dataclass(frozen=True)
@@ -241,7 +239,7 @@ class DungeonEscape(core.Env):
             return jnp.concatenate([offset / R, jnp.ones_like(offset[..., :1])], -1) * visible[..., None]
 
         A = self.num_agents
-        walls = jnp.concatenate([pos, (p.size - 1) - pos], axis=-1)[:, jnp.array([0, 2, 1, 3])] / (p.size - 1)
+        walls = wall_distances(pos, p.size)
         dragons = seen(
             jnp.broadcast_to(s.dragon_pos, (A,) + s.dragon_pos.shape),
             jnp.broadcast_to(s.dragon_alive, (A, self.num_dragons)),

@@ -97,9 +97,8 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
+from mapoca_jax.envs.grid import MOVES, wall_distances
 
-# no-op, up, down, left, right as (dx, dy); y grows upwards.
-MOVES = jnp.array([[0, 0], [0, 1], [0, -1], [-1, 0], [1, 0]], jnp.int32)
 UP = 1
 
 
@@ -273,7 +272,7 @@ class PushBlock(core.Env):
             feat = jnp.concatenate([offset / R, jnp.ones_like(offset[..., :1])], -1) * visible[..., None]
             return feat.reshape(A, -1)
 
-        walls = jnp.concatenate([pos, (p.size - 1) - pos], axis=-1)[:, jnp.array([0, 2, 1, 3])] / (p.size - 1)
+        walls = wall_distances(pos, p.size)
         blocks = seen(
             jnp.broadcast_to(s.block_pos, (A, self.num_blocks, 2)),
             jnp.broadcast_to(s.block_alive, (A, self.num_blocks)),
