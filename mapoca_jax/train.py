@@ -3,9 +3,10 @@
 Read top to bottom, ``make_trainer`` is the whole algorithm loop:
 
 1. ``rollout``: ``lax.scan`` over ``num_steps`` steps of ``num_envs`` vmapped
-   environments; the shared actor samples an action for every live slot and the
-   algorithm's critic evaluates what it needs (baselines, bootstrap values) with
-   the same parameters, given the actor's action probabilities too.
+   environments; the shared actor samples an action for every live slot. Then the
+   algorithm's critic evaluates what it needs (baselines, bootstrap values) on the
+   whole segment at once, with the same parameters, given the actor's action
+   probabilities too.
 2. ``algo.targets``: lambda-returns and per-agent advantages, normalised over the
    live (step, agent) entries of the batch.
 3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
@@ -256,9 +257,6 @@ def make_trainer(config: TrainConfig) -> Trainer:
             log_prob, _ = log_prob_and_entropy(logits, action)
             env_state, ts = jax.vmap(env.step)(jax.random.split(k_env, B), rs.env_state, action)
             policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
-            critic_out = algo.rollout(
-                rs.params["critic"], rs.obs, action, rs.active, ts.final_obs, ts.final_active, policy
-            )
             transition = Trajectory(
                 obs=rs.obs,
                 active=rs.active,
@@ -270,7 +268,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 terminated=ts.terminated,
                 truncated=ts.truncated,
                 next_active=ts.final_active,
-                critic=critic_out,
+                critic={},
             )
             # Episode statistics, reduced to scalars at once (nothing piles up):
             # sums over the episodes that ended at this step.
@@ -295,10 +293,17 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 episode_length=jnp.where(done, 0, episode_length),
                 episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
             )
-            return rs, (transition, stats)
+            return rs, (transition, ts.final_obs, policy, stats)
 
-        rs, (traj, stats) = jax.lax.scan(step, rs, None, length=T)
-        return rs, traj, jax.tree.map(jnp.sum, stats)
+        critic_params = rs.params["critic"]
+        rs, (traj, next_obs, policy, stats) = jax.lax.scan(step, rs, None, length=T)
+        # The critic's rollout outputs for the whole segment at once ([T, B, ...]),
+        # with the parameters that collected it: the same numbers as evaluating it
+        # inside the scan, in T times fewer, T times larger products.
+        critic_out = algo.rollout(
+            critic_params, traj.obs, traj.action, traj.active, next_obs, traj.next_active, policy
+        )
+        return rs, traj.replace(critic=critic_out), jax.tree.map(jnp.sum, stats)
 
     def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
         logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
