@@ -30,6 +30,10 @@ import numpy as np
 kaiming = nn.initializers.variance_scaling(2.0, "fan_in", "normal")
 MASKED_LOGIT = -1e9  # logit of an unavailable action: finite, so no NaN anywhere
 MASKED_SCORE = -1e6  # attention score of a masked key (ML-Agents' choice)
+# From this many agent slots the critic mixes its counterfactual sets in O(A^2 H)
+# (ResidualSelfAttention.counterfactual_and_value); below it the O(A^3 H) einsum of
+# ResidualSelfAttention.sets is faster on CPU (measured crossover between 12 and 20).
+LEAVE_ONE_OUT_FROM = 16
 
 
 def masked_mean(x: jax.Array, mask: jax.Array, axis: int = -2) -> jax.Array:
@@ -187,6 +191,83 @@ class ResidualSelfAttention(nn.Module):
     def __call__(self, x: jax.Array, mask: jax.Array) -> jax.Array:
         return self.sets(x, None, np.ones((1, x.shape[-2]), bool), mask)[..., 0, :, :]
 
+    def counterfactual_and_value(self, own: jax.Array, other: jax.Array, mask: jax.Array) -> jax.Array:
+        """The POCA critic's ``A + 1`` sets (:func:`counterfactual_sets`) with the
+        softmax and the mixing in ``O(A^2 H)`` instead of ``O(A^3 H)``.
+
+        ``own, other [..., A, H]``, ``mask [..., A]`` -> ``[..., A + 1, A, H]``, equal to
+        ``sets(own, other, counterfactual_sets(A), mask)`` wherever a set has a live
+        key. Set ``j < A`` differs from "every agent by ``other``" in one key, so for
+        a query ``n != j`` (one head; ``e_m = exp(s_nm - c)``, ``s`` the scores of
+        ``other``'s query against ``other``'s keys, ``t`` against ``own``'s keys)::
+
+            mix_jn = (sum_{m != j} e_m v_m + exp(t_nj - c) u_j) / (sum_{m != j} e_m + exp(t_nj - c))
+
+        with ``v, u`` the values of ``other`` and ``own``. The sums over ``m != j``
+        come from one sum per query: the query's largest term (its top key) is kept
+        apart and the sum of the rest is taken once, so a removed key is never the
+        dominant term of what it is removed from (no cancellation) and every shift
+        ``c`` is the largest score of its own sum (no underflow). Queries ``n = j``
+        (agent ``j`` by its observation) and the value's set are ordinary ``A x A``
+        softmaxes. What follows the mixing (``W_o``, residual, LayerNorm) is per set
+        member, ``(A + 1) A H^2``, as in :meth:`sets`."""
+        A = own.shape[-2]
+        h, q, k, v = self._entities(jnp.concatenate([own, other], axis=-2))
+        q0, k0, v0 = (y[..., :A, :, :] for y in (q, k, v))  # [..., A, heads, d], by observation
+        q1, k1, v1 = (y[..., A:, :, :] for y in (q, k, v))  # by observation and action
+        score = lambda a, b: jnp.einsum("...nhd,...mhd->...nmh", a, b)  # [..., n, m, heads]
+        mix = lambda w, x: jnp.einsum("...nmh,...mhd->...nhd", w, x)
+        live = mask[..., None, :, None]  # of the keys m
+        eye = np.eye(A, dtype=bool)[:, :, None]
+        s00, s01, s10, s11 = score(q0, k0), score(q0, k1), score(q1, k0), score(q1, k1)
+
+        # The value's set: every entity by `own`.
+        w = jax.nn.softmax(jnp.where(live, s00, MASKED_SCORE), axis=-2)
+        mixed_value = mix(w, v0)  # [..., A, heads, d]
+        # Query j of set j: agent j by `own`, its keys `own[j]` and `other[m != j]`.
+        w = jax.nn.softmax(jnp.where(live, jnp.where(eye, s00, s01), MASKED_SCORE), axis=-2)
+        w_own = jnp.sum(jnp.where(eye, w, 0.0), axis=-2)  # [..., j, heads]
+        mixed_self = mix(jnp.where(eye, 0.0, w), v1) + w_own[..., None] * v0  # [..., j, heads, d]
+
+        # Queries n != j of set j: `other[n]` over keys `other[m != j]` and `own[j]`.
+        s11 = jnp.where(live, s11, MASKED_SCORE)
+        top = jax.nn.one_hot(jnp.argmax(s11, axis=-2), A, axis=-2, dtype=bool)  # [..., n, m, heads]
+        rest = live & ~top
+        first = jax.lax.stop_gradient(jnp.max(s11, axis=-2))  # [..., n, heads]
+        second = jax.lax.stop_gradient(jnp.max(jnp.where(rest, s11, MASKED_SCORE), axis=-2))
+        e_rest = jnp.exp(jnp.where(rest, s11 - second[..., None, :], MASKED_SCORE))
+        z_rest, n_rest = jnp.sum(e_rest, axis=-2), mix(e_rest, v1)  # [..., n, heads(, d)]
+        s_top = jnp.sum(jnp.where(top, s11, 0.0), axis=-2)
+        v_top = mix(top.astype(v1.dtype), v1)
+        # Indexed [..., j (set), n (query), heads] from here on.
+        removed = jnp.swapaxes(s11, -3, -2)  # score of the key other[j] that set j drops
+        added = jnp.swapaxes(jnp.where(live, s10, MASKED_SCORE), -3, -2)  # of own[j] that it adds
+        j_is_top = jnp.swapaxes(top, -3, -2)
+        shift = jax.lax.stop_gradient(
+            jnp.maximum(jnp.where(j_is_top, second[..., None, :, :], first[..., None, :, :]), added)
+        )
+        e_rest = jnp.exp(second[..., None, :, :] - shift)
+        e_added = jnp.exp(added - shift)
+        # With j not the top key: add the top key back, take key j out of the rest.
+        e_top = jnp.exp(jnp.where(j_is_top, MASKED_SCORE, s_top[..., None, :, :] - shift))
+        e_removed = jnp.exp(jnp.where(j_is_top, MASKED_SCORE, removed - shift))
+        ex = lambda e: e[..., None]
+        numerator = (
+            ex(e_rest) * n_rest[..., None, :, :, :]
+            + ex(e_added) * v0[..., :, None, :, :]
+            + ex(e_top) * v_top[..., None, :, :, :]
+            - ex(e_removed) * v1[..., :, None, :, :]
+        )
+        denominator = e_rest * z_rest[..., None, :, :] + e_added + e_top - e_removed
+        mixed_other = numerator / ex(jnp.maximum(denominator, 1e-30))  # [..., j, n, heads, d]
+
+        mixed = jnp.where(eye[..., None], mixed_self[..., :, None, :, :], mixed_other)
+        mixed = jnp.concatenate([mixed, mixed_value[..., None, :, :, :]], axis=-4)
+        # mixed: [..., A + 1 (set), A (entity), heads, d]
+        out = mixed.reshape(mixed.shape[:-2] + (self.embed,)) @ self.out_kernel + self.out_bias
+        members = counterfactual_sets(A)[:, :, None]
+        return _layer_norm(out + jnp.where(members, h[..., None, :A, :], h[..., None, A:, :]))
+
     def counterfactual(self, own: jax.Array, other: jax.Array, mask: jax.Array) -> jax.Array:
         """The attention of ``A`` sets at once: set ``j`` holds ``own[j]`` and
         ``other[i]`` for ``i != j``. ``own, other [..., A, H]``, ``mask [..., A]`` ->
@@ -246,7 +327,10 @@ class POCACritic(nn.Module):
         f = nn.swish(self.obs_action_encoder(jnp.concatenate([obs, onehot], axis=-1)))  # [..., A, H]
         # Set j < A holds agent j by observation and every other agent by
         # observation-action; set A (the value's) every agent by observation.
-        attended = self.attention.sets(g, f, counterfactual_sets(A), active)  # [..., A + 1, A, H]
+        if A >= LEAVE_ONE_OUT_FROM:
+            attended = self.attention.counterfactual_and_value(g, f, active)  # [..., A + 1, A, H]
+        else:
+            attended = self.attention.sets(g, f, counterfactual_sets(A), active)
         out = self._readout(attended, active[..., None, :])  # [..., A + 1]
         return out[..., A], out[..., :A]
 

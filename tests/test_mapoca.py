@@ -5,8 +5,15 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mapoca_jax import networks
 from mapoca_jax.algos import common
-from mapoca_jax.networks import POCACritic, ResidualSelfAttention, masked_mean
+from mapoca_jax.networks import (
+    LEAVE_ONE_OUT_FROM,
+    POCACritic,
+    ResidualSelfAttention,
+    counterfactual_sets,
+    masked_mean,
+)
 
 
 def _python_lambda_returns(r, v, term, done, gamma, lam):
@@ -102,6 +109,63 @@ def test_counterfactual_sets_equal_attention_over_each_set_built_by_hand():
         np.testing.assert_allclose(fast[:, j], rsa.apply(params, entities, mask), rtol=1e-5, atol=1e-5)
 
 
+def _sets_both_ways(A, H=16, batch=6, qk_scale=1.0, seed=0):
+    """The counterfactual-and-value sets by the per-set einsum and by the leave-one-out
+    mixing, with a mask holding an all-dead row, an all-live row and random rows."""
+    rsa = ResidualSelfAttention(H, 4)
+    k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(seed), 4)
+    own, other = jax.random.normal(k1, (batch, A, H)), jax.random.normal(k2, (batch, A, H))
+    mask = jax.random.bernoulli(k4, 0.6, (batch, A)).at[0].set(False).at[1].set(True)
+    params = rsa.init(k3, own, mask)
+    scale = lambda path, x: x * qk_scale if path[1].key in ("query", "key") else x
+    params = jax.tree_util.tree_map_with_path(scale, params)
+    per_set = jax.jit(
+        lambda p, o, t: rsa.apply(p, o, t, counterfactual_sets(A), mask, method=ResidualSelfAttention.sets)
+    )
+    loo = jax.jit(
+        lambda p, o, t: rsa.apply(p, o, t, mask, method=ResidualSelfAttention.counterfactual_and_value)
+    )
+    return per_set, loo, (params, own, other), np.asarray(mask).any(-1)
+
+
+@pytest.mark.parametrize("A", [1, 5, 17])
+def test_leave_one_out_mixing_equals_the_per_set_einsum_with_its_gradients(A):
+    per_set, loo, args, has_live = _sets_both_ways(A)
+    want, got = per_set(*args), loo(*args)
+    assert got.shape == (6, A + 1, A, 16)
+    assert np.all(np.isfinite(got))  # the all-dead row too
+    np.testing.assert_allclose(got[has_live], want[has_live], rtol=1e-5, atol=2e-6)
+    # A set without a live key is meaningless (callers pool it with the mask); leave it out.
+    w = jax.random.normal(jax.random.PRNGKey(1), want.shape) * has_live[:, None, None, None]
+    loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(f(*a) * w), argnums=(0, 1, 2)))
+    grads = [loss(f)(*args) for f in (per_set, loo)]
+    leaves = [jax.tree.leaves(g) for g in grads]
+    scale = max(float(np.abs(g).max()) for g in leaves[0])  # some leaves are 0 up to rounding
+    for g_want, g_got in zip(*leaves, strict=True):
+        assert np.all(np.isfinite(g_got))
+        np.testing.assert_allclose(g_got, g_want, rtol=1e-4, atol=1e-5 * scale)
+
+
+def test_leave_one_out_mixing_stays_accurate_when_attention_is_peaked():
+    # Query and key weights x20: scores of a few hundred, softmaxes with one weight
+    # near 1, where "sum of all keys minus key j" would cancel catastrophically.
+    per_set, loo, args, has_live = _sets_both_ways(12, qk_scale=20.0, batch=32, seed=3)
+    want, got = per_set(*args), loo(*args)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got[has_live], want[has_live], atol=2e-4)
+
+
+def test_the_critic_switches_to_leave_one_out_mixing_at_its_threshold(monkeypatch):
+    A, D, U = LEAVE_ONE_OUT_FROM, 5, 3
+    critic, params = _critic_and_params(A, D, U)
+    obs, actions, active = _random_batch(jax.random.PRNGKey(11), 4, A, D, U)
+    fast = jax.jit(critic.apply)(params, obs, actions, active)
+    monkeypatch.setattr(networks, "LEAVE_ONE_OUT_FROM", A + 1)  # the per-set einsum instead
+    slow = jax.jit(critic.apply)(params, obs, actions, active)
+    for a, b in zip(fast, slow, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def _naive_attention(x, mask, params, heads=4):
     """The textbook block, written out: LN, Q/K/V, softmax, W_o, residual, LN."""
     p = params["params"]
@@ -125,32 +189,35 @@ def test_attention_block_matches_the_textbook_formula():
     np.testing.assert_allclose(rsa.apply(params, x, mask), _naive_attention(x, mask, params), atol=1e-4)
 
 
-def test_baseline_of_j_ignores_j_action_but_not_others():
-    A, D, U = 3, 6, 4
+@pytest.mark.parametrize("A", [3, LEAVE_ONE_OUT_FROM])
+def test_baseline_of_j_ignores_j_action_but_not_others(A):
+    D, U = 6, 4
     critic, params = _critic_and_params(A, D, U)
     obs, actions, _ = _random_batch(jax.random.PRNGKey(4), 1, A, D, U)
     active = jnp.ones((1, A), bool)
-    _, b = critic.apply(params, obs, actions, active)
+    apply = jax.jit(critic.apply)
+    _, b = apply(params, obs, actions, active)
     changed = actions.at[0, 0].set((actions[0, 0] + 1) % U)
-    _, b2 = critic.apply(params, obs, changed, active)
+    _, b2 = apply(params, obs, changed, active)
     np.testing.assert_allclose(b2[0, 0], b[0, 0], rtol=1e-6)  # agent 0's own action is marginalised
     assert not np.allclose(b2[0, 1:], b[0, 1:])  # the others' baselines see it
 
 
-def test_empty_sets_are_finite_with_finite_gradients():
-    A, D, U = 4, 6, 3
+@pytest.mark.parametrize("A", [4, LEAVE_ONE_OUT_FROM])
+def test_empty_sets_are_finite_with_finite_gradients(A):
+    D, U = 6, 3
     critic, params = _critic_and_params(A, D, U)
     obs = jnp.zeros((2, A, D))
     actions = jnp.zeros((2, A), jnp.int32)
     active = jnp.zeros((2, A), bool)
-    v, b = critic.apply(params, obs, actions, active)
+    v, b = jax.jit(critic.apply)(params, obs, actions, active)
     assert np.all(np.isfinite(v)) and np.all(np.isfinite(b))
 
     def loss(p):
         v, b = critic.apply(p, obs, actions, active)
         return jnp.sum(v) + jnp.sum(b)
 
-    grads = jax.grad(loss)(params)
+    grads = jax.jit(jax.grad(loss))(params)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
     x = jnp.ones((3, A, 8))
     out = ResidualSelfAttention(8, 4).init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((3, A), bool))[0]
