@@ -36,6 +36,51 @@ MASKED_SCORE = -1e6  # attention score of a masked key (ML-Agents' choice)
 LEAVE_ONE_OUT_FROM = 16
 
 
+@jax.custom_vjp
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """``x [..., K] @ w [K, N]``, with a backward pass that runs faster on XLA's CPU
+    backend: the weight gradient ``x^T g`` contracts the batch axis, which XLA's CPU
+    dot emitter does about 3x slower than a product of the same size contracting
+    the feature axis, unless ``x^T`` is first written out (on CPU an optimisation
+    barrier keeps XLA from folding the transpose back into the product). Same
+    values as ``x @ w`` and its usual gradient, up to float rounding."""
+    return x @ w
+
+
+def _matmul_fwd(x, w):
+    return x @ w, (x, w)
+
+
+def _matmul_bwd(res, g):
+    x, w = res
+    x_t = x.reshape(-1, x.shape[-1]).T
+    if jax.default_backend() == "cpu":
+        x_t = jax.lax.optimization_barrier(x_t)
+    return g @ w.T, x_t @ g.reshape(-1, g.shape[-1])
+
+
+matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element_type=None):
+    """``nn.Dense``'s product (last axis of ``x`` with the first of ``w``) through
+    :func:`matmul`."""
+    (contract, batch) = dimension_numbers
+    if contract != ((x.ndim - 1,), (0,)) or batch != ((), ()) or w.ndim != 2:
+        return jax.lax.dot_general(x, w, dimension_numbers, precision, preferred_element_type)
+    return matmul(x, w)
+
+
+def Dense(features: int, kernel_init=None, **kwargs) -> nn.Dense:
+    """``nn.Dense`` (Kaiming-normal init unless given) whose product is :func:`matmul`."""
+    return nn.Dense(
+        features,
+        kernel_init=kaiming if kernel_init is None else kernel_init,
+        dot_general=dense_dot_general,
+        **kwargs,
+    )
+
+
 def masked_mean(x: jax.Array, mask: jax.Array, axis: int = -2) -> jax.Array:
     """Mean of ``x [..., N, H]`` over the entities where ``mask [..., N]``.
 
@@ -54,7 +99,7 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.features:
-            x = nn.swish(nn.Dense(width, kernel_init=kaiming)(x))
+            x = nn.swish(Dense(width)(x))
         return x
 
 
@@ -71,7 +116,7 @@ class Actor(nn.Module):
     @nn.compact
     def __call__(self, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
         x = MLP([self.hidden] * self.layers)(obs)
-        logits = nn.Dense(self.num_actions, kernel_init=nn.initializers.normal(0.01))(x)
+        logits = Dense(self.num_actions, kernel_init=nn.initializers.normal(0.01))(x)
         return jnp.where(action_mask, logits, MASKED_LOGIT)
 
 
@@ -138,7 +183,7 @@ class ResidualSelfAttention(nn.Module):
         H, heads = self.embed, self.heads
         (wq, bq), (wk, bk), (wv, bv) = (m(x.shape[-1]) for m in (self.query, self.key, self.value))
         h = _layer_norm(x)
-        qkv = h @ jnp.concatenate([wq, wk, wv], axis=1) + jnp.concatenate([bq, bk, bv])
+        qkv = matmul(h, jnp.concatenate([wq, wk, wv], axis=1)) + jnp.concatenate([bq, bk, bv])
         split = lambda y: y.reshape(y.shape[:-1] + (heads, H // heads))
         scale = 1.0 / jnp.sqrt(float(H))
         return h, split(qkv[..., :H] * scale), split(qkv[..., H : 2 * H]), split(qkv[..., 2 * H :])
@@ -181,7 +226,7 @@ class ResidualSelfAttention(nn.Module):
                 [jnp.where(by_key, weights, 0.0), jnp.where(by_key, 0.0, weights)], axis=-2
             )
         mixed = jnp.einsum("...sqkh,...khd->...sqhd", weights, v)  # [..., S, N, heads, d]
-        out = mixed.reshape(mixed.shape[:-2] + (self.embed,)) @ self.out_kernel + self.out_bias
+        out = matmul(mixed.reshape(mixed.shape[:-2] + (self.embed,)), self.out_kernel) + self.out_bias
         if other is None:
             h = h[..., None, :, :]
         else:
@@ -264,7 +309,7 @@ class ResidualSelfAttention(nn.Module):
         mixed = jnp.where(eye[..., None], mixed_self[..., :, None, :, :], mixed_other)
         mixed = jnp.concatenate([mixed, mixed_value[..., None, :, :, :]], axis=-4)
         # mixed: [..., A + 1 (set), A (entity), heads, d]
-        out = mixed.reshape(mixed.shape[:-2] + (self.embed,)) @ self.out_kernel + self.out_bias
+        out = matmul(mixed.reshape(mixed.shape[:-2] + (self.embed,)), self.out_kernel) + self.out_bias
         members = counterfactual_sets(A)[:, :, None]
         return _layer_norm(out + jnp.where(members, h[..., None, :A, :], h[..., None, A:, :]))
 
@@ -298,11 +343,11 @@ class POCACritic(nn.Module):
     heads: int = 4
 
     def setup(self) -> None:
-        self.obs_encoder = nn.Dense(self.hidden, kernel_init=kaiming)
-        self.obs_action_encoder = nn.Dense(self.hidden, kernel_init=kaiming)
+        self.obs_encoder = Dense(self.hidden)
+        self.obs_action_encoder = Dense(self.hidden)
         self.attention = ResidualSelfAttention(self.hidden, self.heads)
         self.body = MLP([self.hidden] * self.layers)
-        self.head = nn.Dense(1, kernel_init=kaiming)
+        self.head = Dense(1)
 
     def _readout(self, attended: jax.Array, mask: jax.Array) -> jax.Array:
         """Attended entities ``[..., N, H]``, ``mask [..., N]`` (broadcastable) -> scalar ``[...]``."""
@@ -365,4 +410,4 @@ class ValueMLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return nn.Dense(1, kernel_init=kaiming)(MLP([self.hidden] * self.layers)(x))[..., 0]
+        return Dense(1)(MLP([self.hidden] * self.layers)(x))[..., 0]

@@ -166,6 +166,18 @@ def test_the_critic_switches_to_leave_one_out_mixing_at_its_threshold(monkeypatc
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
+def test_matmul_has_the_gradient_of_a_plain_product_also_under_vmap():
+    k1, k2, k3 = jax.random.split(jax.random.PRNGKey(12), 3)
+    x, w = jax.random.normal(k1, (3, 7, 5)), jax.random.normal(k2, (5, 4))
+    g = jax.random.normal(k3, (3, 7, 4))
+    for f in (networks.matmul, jax.vmap(networks.matmul, in_axes=(0, None))):
+        want = jax.grad(lambda x, w: jnp.sum(jnp.matmul(x, w) * g), argnums=(0, 1))(x, w)
+        got = jax.grad(lambda x, w, f=f: jnp.sum(f(x, w) * g), argnums=(0, 1))(x, w)
+        np.testing.assert_allclose(f(x, w), x @ w, rtol=1e-6)
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def _naive_attention(x, mask, params, heads=4):
     """The textbook block, written out: LN, Q/K/V, softmax, W_o, residual, LN."""
     p = params["params"]

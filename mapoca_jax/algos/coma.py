@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 
 from mapoca_jax.algos import common
-from mapoca_jax.networks import MLP, ValueMLP, absorbing_state, flatten_agents, kaiming
+from mapoca_jax.networks import MLP, Dense, ValueMLP, absorbing_state, flatten_agents
 
 
 class COMACritic(nn.Module):
@@ -69,7 +69,7 @@ class COMACritic(nn.Module):
             ],
             axis=-1,
         )
-        return nn.Dense(U, kernel_init=kaiming)(MLP([self.hidden] * self.layers)(features))
+        return Dense(U)(MLP([self.hidden] * self.layers)(features))
 
 
 def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
