@@ -255,7 +255,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
             action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
             log_prob, _ = log_prob_and_entropy(logits, action)
-            env_state, ts = jax.vmap(env.step)(jax.random.split(k_env, B), rs.env_state, action)
+            env_state, ts = env.step_batch(k_env, rs.env_state, action)
             policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
             transition = Trajectory(
                 obs=rs.obs,

@@ -13,8 +13,26 @@ from mapoca_jax import envs
 
 
 @functools.cache
-def _runner(name: str, steps: int, num_envs: int):
+def _runner(name: str, steps: int, num_envs: int, how: str = "step"):
     env = envs.make(name)
+
+    def step(key, state, actions):
+        if how == "step":
+            return jax.vmap(env.step)(jax.random.split(key, num_envs), state, actions)
+        if how == "step_batch":
+            return env.step_batch(key, state, actions)
+        # What step_batch must equal: every env steps with keys[0, b] and, where its
+        # episode ended, restarts from reset(keys[1, b]), as `step` itself does.
+        keys = jax.random.split(key, (2, num_envs))
+        state, ts = jax.vmap(env.step_no_reset)(keys[0], state, actions)
+        fresh, fresh_ts = jax.vmap(env.reset)(keys[1])
+        pick = lambda f, s: jnp.where(ts.done.reshape((-1,) + (1,) * (s.ndim - 1)), f, s)
+        state = jax.tree.map(pick, fresh, state)
+        return state, ts.replace(
+            obs=pick(fresh_ts.obs, ts.obs),
+            active=pick(fresh_ts.active, ts.active),
+            action_mask=pick(fresh_ts.action_mask, ts.action_mask),
+        )
 
     def run(key):
         state, ts = jax.vmap(env.reset)(jax.random.split(key, num_envs))
@@ -25,7 +43,7 @@ def _runner(name: str, steps: int, num_envs: int):
             logits = jnp.where(ts.action_mask, 0.0, -1e9)
             actions = jax.random.categorical(ka, logits)
             acted = ts.active
-            state, ts = jax.vmap(env.step)(jax.random.split(ks, num_envs), state, actions)
+            state, ts = step(ks, state, actions)
             return (state, ts), (ts, state.time, acted)
 
         _, out = jax.lax.scan(body, (state, ts), jax.random.split(key, steps))
@@ -34,10 +52,11 @@ def _runner(name: str, steps: int, num_envs: int):
     return jax.jit(run)
 
 
-def _rollout(name: str, seed: int, steps: int, num_envs: int = 16):
+def _rollout(name: str, seed: int, steps: int, num_envs: int = 16, how: str = "step"):
     """Random (masked) actions: the first TimeStep and the stacked ``[steps, B, ...]``
-    TimeSteps, episode clocks and who acted at each step."""
-    return _runner(name, steps, num_envs)(jax.random.PRNGKey(seed))
+    TimeSteps, episode clocks and who acted at each step; ``how`` the batch steps:
+    ``vmap(env.step)``, ``env.step_batch`` or the reference that step_batch must equal."""
+    return _runner(name, steps, num_envs, how)(jax.random.PRNGKey(seed))
 
 
 @pytest.mark.parametrize("name", envs.names())
@@ -81,6 +100,17 @@ def test_random_play_invariants(name, seed):
 def test_same_key_same_episode(name):
     a = _rollout(name, 3, steps=20, num_envs=4)
     b = _rollout(name, 4 - 1, steps=20, num_envs=4)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_step_batch_equals_stepping_and_resetting_each_env(name):
+    steps = envs.make(name).max_steps + 10  # past the first time limit: every env resets
+    a = _rollout(name, 5, steps=steps, num_envs=4, how="reference")
+    b = _rollout(name, 5, steps=steps, num_envs=4, how="step_batch")
+    ts = a[1][0]
+    assert np.any(np.asarray(ts.done)) and not np.all(np.asarray(ts.done))  # both branches taken
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 

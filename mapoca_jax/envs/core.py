@@ -15,6 +15,8 @@ returned state and ``ts.obs`` / ``ts.active`` / ``ts.action_mask`` already belon
 to a fresh episode, while ``ts.final_obs`` / ``ts.final_active`` hold the true last
 observation of the episode that ended, so a learner can bootstrap a truncated
 episode from it. When no episode ends, ``final_obs`` equals ``obs``.
+``env.step_batch(key, states, actions)`` steps a batch of environments the same
+way, drawing fresh episodes only at steps where one ended (what the trainer uses).
 
 A task subclasses :class:`Env` and writes three functions of its own state:
 ``_reset(key) -> state``, ``_transition(key, state, actions) -> Transition`` and
@@ -145,6 +147,36 @@ class Env:
             action_mask=jnp.where(done, fresh_mask, ts.action_mask),
         )
         return next_state, ts
+
+    def step_batch(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
+        """One step of ``B`` environments (batched ``state``, ``actions [B, A]``) from
+        one key: environment ``b`` steps with ``keys[0, b]`` and, if its episode
+        ended, restarts from ``reset(keys[1, b])``, ``keys = split(key, (2, B))``.
+
+        Equal to ``step`` on every environment except for how the keys are made, and
+        cheaper: the fresh episodes are drawn only at steps where some episode of
+        the batch ended (a ``lax.cond`` outside the vmap, where ``step`` computes a
+        reset at every step and selects it), and the keys come from one split.
+        (Under a further ``vmap`` the cond becomes a select and both branches run.)"""
+        B = actions.shape[0]
+        keys = jax.random.split(key, (2, B))
+        state, ts = jax.vmap(self.step_no_reset)(keys[0], state, actions)
+        done = ts.done  # [B]
+
+        def with_resets(operand):
+            state, ts = operand
+            fresh = jax.vmap(self._reset)(keys[1])
+            fresh_obs, fresh_active, fresh_mask = jax.vmap(self._observe_masked)(fresh)
+            pick = lambda f, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), f, s)
+            state = jax.tree.map(pick, fresh, state)
+            ts = ts.replace(
+                obs=pick(fresh_obs, ts.obs),
+                active=pick(fresh_active, ts.active),
+                action_mask=pick(fresh_mask, ts.action_mask),
+            )
+            return state, ts
+
+        return jax.lax.cond(jnp.any(done), with_resets, lambda operand: operand, (state, ts))
 
     def step_no_reset(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
         """One step without the auto-reset: the state and observation stay those of
