@@ -7,8 +7,8 @@ same process.
 
 XLA's ``cost_analysis()`` counts the body of a loop once, so the compiled update
 (a scan over rollout steps, and scans over epochs and minibatches) is analysed
-together with its two loop bodies compiled alone: one rollout step (actor,
-environment step, the algorithm's rollout critic) and one minibatch step (the
+together with its two loop bodies compiled alone: one rollout step (actor and
+environment step; the critic's evaluation of the segment follows the scan) and one minibatch step (the
 trainer's loss, its gradient and the Adam update, rewritten here as the trainer
 writes them). Per update::
 
@@ -49,18 +49,16 @@ def loop_bodies(config: TrainConfig):
     env, algo, actor = trainer.env, trainer.algo, trainer.actor
     hp = config.hparams()
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), hp)
-    B = config.num_envs
     M = config.batch_size // config.num_minibatches
 
     def rollout_step(params, env_state, obs, active, action_mask, key):
+        # As the trainer's scan body: the actor and the environment (the critic
+        # evaluates the whole segment after the scan, counted in "the rest").
         k_act, k_env = jax.random.split(key)
         logits = actor.apply(params["actor"], obs, action_mask)
         action = jnp.where(active, jax.random.categorical(k_act, logits), 0)
-        env_state, ts = jax.vmap(env.step)(jax.random.split(k_env, B), env_state, action)
-        out = algo.rollout(
-            params["critic"], obs, action, active, ts.final_obs, ts.final_active, jax.nn.softmax(logits)
-        )
-        return env_state, ts.obs, out
+        env_state, ts = env.step_batch(k_env, env_state, action)
+        return env_state, ts.obs, jax.nn.softmax(logits)
 
     rollout_c = (
         jax.jit(rollout_step)
