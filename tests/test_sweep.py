@@ -66,14 +66,15 @@ def test_learning_rate_changes_learning(grid):
     # The first rollout comes before any update: the same seed sees the same episodes.
     for key in ("episodes", "episode_return", "episode_length"):
         np.testing.assert_array_equal(fast[0][key], slow[0][key], err_msg=key)
-    # Afterwards the policies (hence entropy and KL of every later update) part ways.
+    # Afterwards the policy moves at every update far more in the fast member (KL
+    # between the acting and the updated policy: about 900x the slow member's here),
+    # while the slow one stays at its nearly uniform start. (The entropy drift of
+    # these 16 tiny Adam steps, about 1e-4, is of the order of the batch-to-batch
+    # noise of the slow member's, so it is not compared.)
     kl_fast, kl_slow = np.abs(column(fast, "approx_kl")[1:]), np.abs(column(slow, "approx_kl")[1:])
     assert kl_fast.mean() > 100 * kl_slow.mean(), (kl_fast.mean(), kl_slow.mean())
     uniform = math.log(5)  # the initial policy is close to uniform over 5 actions
     assert abs(column(slow, "entropy")[-1] - column(slow, "entropy")[0]) < 1e-3 * uniform
-    assert abs(column(fast, "entropy")[-1] - column(fast, "entropy")[0]) > 10 * abs(
-        column(slow, "entropy")[-1] - column(slow, "entropy")[0]
-    )
 
 
 def test_a_member_matches_the_single_run_with_threefry(grid):
