@@ -17,7 +17,9 @@ columns are left out when ``jaxmarl`` is not installed.
 
 ``--breakdown`` adds, per environment, the throughput of the same step without
 the auto-reset of ``core.Env.step`` (``_transition`` + observation only), to show
-what computing a fresh reset at every step costs.
+what computing a fresh reset at every step costs. ``--batched`` adds
+``Env.step_batch``, which draws fresh episodes only at steps where one ended (what
+the trainer steps with).
 
     python benchmarks/env_throughput.py                       # all envs, 1/64/1024/4096
     python benchmarks/env_throughput.py --num-envs 4096 --steps 200 --reps 7 --out table.md
@@ -80,10 +82,16 @@ def _no_reset_step(env: envs.Env):
     return step
 
 
-def ours_program(env: envs.Env, num_envs: int, steps: int, step_fn=None) -> tuple[Callable, tuple]:
-    """``(jitted run, args)``: ``run(key, state, mask, checksum)`` scans ``steps`` steps."""
+def ours_program(
+    env: envs.Env, num_envs: int, steps: int, step_fn=None, batched: bool = False
+) -> tuple[Callable, tuple]:
+    """``(jitted run, args)``: ``run(key, state, mask, checksum)`` scans ``steps`` steps
+    of ``vmap(step_fn)`` (default ``env.step``), or of ``env.step_batch`` if ``batched``."""
     step_fn = env.step if step_fn is None else step_fn
-    vstep = jax.vmap(step_fn)
+    if batched:
+        vstep = lambda keys, state, actions: env.step_batch(keys[0], state, actions)
+    else:
+        vstep = jax.vmap(step_fn)
 
     def run(key, state, mask, checksum):
         def body(carry, key):
@@ -188,6 +196,9 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--envs", nargs="+", default=None, help="only these registered environments")
     parser.add_argument("--no-jaxmarl", action="store_true", help="skip the JaxMARL comparison")
     parser.add_argument("--breakdown", action="store_true", help="also time the step without auto-reset")
+    parser.add_argument(
+        "--batched", action="store_true", help="also time Env.step_batch (what the trainer steps with)"
+    )
     parser.add_argument("--out", default=None, help="also write the markdown table to this file")
     args = parser.parse_args(argv)
 
@@ -205,6 +216,8 @@ def main(argv: list[str] | None = None) -> str:
     header = ["env", "num_envs", "env-steps/s", "compile (s)"]
     if args.breakdown:
         header += ["no auto-reset env-steps/s", "auto-reset share of step time"]
+    if args.batched:
+        header += ["step_batch env-steps/s", "step_batch / vmap(step)"]
     if have_jaxmarl:
         header += ["JaxMARL env-steps/s", "JaxMARL compile (s)", "ours / JaxMARL"]
     rows = []
@@ -214,6 +227,8 @@ def main(argv: list[str] | None = None) -> str:
             programs = {"ours": ours_program(env, B, args.steps)}
             if args.breakdown:
                 programs["no_reset"] = ours_program(env, B, args.steps, _no_reset_step(env))
+            if args.batched:
+                programs["batched"] = ours_program(env, B, args.steps, batched=True)
             if have_jaxmarl and name == "simple_spread":
                 programs["jaxmarl"] = jaxmarl_program(B, args.steps)
             res = measure(programs, B, args.steps, args.reps)
@@ -222,6 +237,9 @@ def main(argv: list[str] | None = None) -> str:
             if args.breakdown:
                 fast = res["no_reset"][0]
                 row += [_fmt_rate(fast), f"{1 - rate / fast:.0%}"]
+            if args.batched:
+                batched = res["batched"][0]
+                row += [_fmt_rate(batched), f"{batched / rate:.2f}x"]
             if have_jaxmarl:
                 if "jaxmarl" in res:
                     theirs, their_comp = res["jaxmarl"]
