@@ -138,15 +138,7 @@ class Env:
         key_step, key_reset = jax.random.split(key)
         state, ts = self.step_no_reset(key_step, state, actions)
         fresh = self._reset(key_reset)
-        fresh_obs, fresh_active, fresh_mask = self._observe_masked(fresh)
-        done = ts.done
-        next_state = jax.tree.map(lambda f, s: jnp.where(done, f, s), fresh, state)
-        ts = ts.replace(
-            obs=jnp.where(done, fresh_obs, ts.obs),
-            active=jnp.where(done, fresh_active, ts.active),
-            action_mask=jnp.where(done, fresh_mask, ts.action_mask),
-        )
-        return next_state, ts
+        return _restart_where(ts.done, fresh, self._observe_masked(fresh), state, ts)
 
     def step_batch(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
         """One step of ``B`` environments (batched ``state``, ``actions [B, A]``) from
@@ -164,17 +156,8 @@ class Env:
         done = ts.done  # [B]
 
         def with_resets(operand):
-            state, ts = operand
             fresh = jax.vmap(self._reset)(keys[1])
-            fresh_obs, fresh_active, fresh_mask = jax.vmap(self._observe_masked)(fresh)
-            pick = lambda f, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - 1)), f, s)
-            state = jax.tree.map(pick, fresh, state)
-            ts = ts.replace(
-                obs=pick(fresh_obs, ts.obs),
-                active=pick(fresh_active, ts.active),
-                action_mask=pick(fresh_mask, ts.action_mask),
-            )
-            return state, ts
+            return _restart_where(done, fresh, jax.vmap(self._observe_masked)(fresh), *operand)
 
         return jax.lax.cond(jnp.any(done), with_resets, lambda operand: operand, (state, ts))
 
@@ -227,6 +210,18 @@ _REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
 # Names with this prefix are JaxMARL environments (``jaxmarl:SMAX``), built by
 # :mod:`mapoca_jax.envs.jaxmarl_adapter` with the keyword arguments of ``jaxmarl.make``.
 JAXMARL_PREFIX = "jaxmarl:"
+
+
+def _restart_where(done: jax.Array, fresh: Any, fresh_view: tuple, state: Any, ts: TimeStep):
+    """Auto-reset: where ``done`` (a scalar, or ``[B]`` for a batch) the fresh
+    episode's state and first ``(obs, active, action_mask)`` replace the ended
+    one's; ``ts.final_obs`` / ``final_active`` keep the episode's true last view."""
+    pick = lambda f, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - done.ndim)), f, s)
+    obs, active, mask = fresh_view
+    state = jax.tree.map(pick, fresh, state)
+    return state, ts.replace(
+        obs=pick(obs, ts.obs), active=pick(active, ts.active), action_mask=pick(mask, ts.action_mask)
+    )
 
 
 def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
