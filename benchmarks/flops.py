@@ -7,10 +7,10 @@ same process.
 
 XLA's ``cost_analysis()`` counts the body of a loop once, so the compiled update
 (a scan over rollout steps, and scans over epochs and minibatches) is analysed
-together with its two loop bodies compiled alone: one rollout step (actor and
-environment step; the critic's evaluation of the segment follows the scan) and one minibatch step (the
-trainer's loss, its gradient and the Adam update, rewritten here as the trainer
-writes them). Per update::
+together with its two loop bodies compiled alone, the trainer's own
+``Trainer.rollout_step`` (actor and environment step; the critic's evaluation of
+the segment follows the scan) and ``Trainer.minibatch_step`` (the loss, its
+gradient and the Adam update). Per update::
 
     flops = T * rollout_step + epochs * minibatches * minibatch_step
             + (update - rollout_step - minibatch_step)      # the rest, counted once
@@ -29,10 +29,9 @@ import time
 
 import jax
 import jax.numpy as jnp
-import optax
 from bench_util import UpdateRunner, machine, matmul_peak, write_table
 
-from mapoca_jax.algos.common import Trajectory, log_prob_and_entropy, masked_mean, ppo_policy_loss
+from mapoca_jax.algos.common import Trajectory
 from mapoca_jax.train import TrainConfig, make_trainer
 
 
@@ -46,25 +45,12 @@ def flops_of(compiled) -> float:
 def loop_bodies(config: TrainConfig):
     """FLOPs of one rollout step (``B`` envs) and of one minibatch step (``M`` env-steps)."""
     trainer = make_trainer(config)
-    env, algo, actor = trainer.env, trainer.algo, trainer.actor
+    env = trainer.env
     hp = config.hparams()
     state = jax.jit(trainer.init)(jax.random.PRNGKey(0), hp)
     M = config.batch_size // config.num_minibatches
 
-    def rollout_step(params, env_state, obs, active, action_mask, key):
-        # As the trainer's scan body: the actor and the environment (the critic
-        # evaluates the whole segment after the scan, counted in "the rest").
-        k_act, k_env = jax.random.split(key)
-        logits = actor.apply(params["actor"], obs, action_mask)
-        action = jnp.where(active, jax.random.categorical(k_act, logits), 0)
-        env_state, ts = env.step_batch(k_env, env_state, action)
-        return env_state, ts.obs, jax.nn.softmax(logits)
-
-    rollout_c = (
-        jax.jit(rollout_step)
-        .lower(state.params, state.env_state, state.obs, state.active, state.action_mask, state.key)
-        .compile()
-    )
+    rollout_c = jax.jit(trainer.rollout_step).lower(state).compile()
 
     # A minibatch of M env-steps with the trajectory's shapes (first observations of M
     # environments; the values do not change the FLOP count).
@@ -86,22 +72,8 @@ def loop_bodies(config: TrainConfig):
     )
     targets = {"group_return": jnp.zeros((M,)), "agent_return": jnp.zeros((M, A))}
     advantage = jnp.zeros((M, A))
-    tx = optax.adam(config.learning_rate)
-    opt_state = tx.init(state.params)
-
-    def loss_fn(params, batch, targets, advantage):
-        logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
-        log_prob, entropy = log_prob_and_entropy(logits, batch.action)
-        policy_loss, _ = ppo_policy_loss(log_prob, batch.log_prob, advantage, batch.active, hp.clip_eps)
-        critic_loss, _ = algo.critic_loss(params["critic"], batch, targets, hp)
-        return policy_loss + critic_loss - hp.ent_coef * masked_mean(entropy, batch.active)
-
-    def minibatch_step(params, opt_state, batch, targets, advantage):
-        grads = jax.grad(loss_fn)(params, batch, targets, advantage)
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state
-
-    mb_c = jax.jit(minibatch_step).lower(state.params, opt_state, batch, targets, advantage).compile()
+    carry = (state.params, state.opt_state)
+    mb_c = jax.jit(trainer.minibatch_step).lower(carry, (batch, targets, advantage), hp).compile()
     return flops_of(rollout_c), flops_of(mb_c)
 
 

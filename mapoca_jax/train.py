@@ -178,7 +178,8 @@ class RunnerState:
 class Trainer(NamedTuple):
     """The pure functions of a run: ``init(key, hp)``, ``update(state, hp)``,
     ``run_chunk(state, hp, n)`` (n updates, metrics stacked ``[n]``) and
-    ``train(key, hp)`` (the whole run)."""
+    ``train(key, hp)`` (the whole run); and the two loop bodies of an update,
+    ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone)."""
 
     config: TrainConfig
     env: envs.Env
@@ -188,6 +189,8 @@ class Trainer(NamedTuple):
     update: Any
     run_chunk: Any
     train: Any
+    rollout_step: Any  # the rollout scan's body, ``(state, None) -> (state, outputs)``
+    minibatch_step: Any  # ``((params, opt_state), (batch, targets, advantage), hp)``
 
 
 PRNG_IMPLS = ("threefry2x32", "rbg", "unsafe_rbg")
@@ -249,54 +252,55 @@ def make_trainer(config: TrainConfig) -> Trainer:
             update=jnp.zeros((), jnp.int32),
         )
 
-    def rollout(rs: RunnerState) -> tuple[RunnerState, Trajectory, dict]:
-        def step(rs: RunnerState, _):
-            key, k_act, k_env = jax.random.split(rs.key, 3)
-            logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
-            action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
-            log_prob, _ = log_prob_and_entropy(logits, action)
-            env_state, ts = env.step_batch(k_env, rs.env_state, action)
-            policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
-            transition = Trajectory(
-                obs=rs.obs,
-                active=rs.active,
-                action_mask=rs.action_mask,
-                action=action,
-                log_prob=jnp.where(rs.active, log_prob, 0.0),
-                reward=ts.reward,
-                group_reward=ts.group_reward,
-                terminated=ts.terminated,
-                truncated=ts.truncated,
-                next_active=ts.final_active,
-                critic={},
-            )
-            # Episode statistics, reduced to scalars at once (nothing piles up):
-            # sums over the episodes that ended at this step.
-            done = ts.done
-            episode_return = rs.episode_return + ts.group_reward + jnp.sum(ts.reward, axis=-1)
-            episode_length = rs.episode_length + 1
-            episode_info = {k: rs.episode_info[k] + v for k, v in ts.info.items()}
-            ended = lambda x: jnp.sum(jnp.where(done, x, 0))
-            stats = {
-                "episodes": jnp.sum(done),
-                "return_sum": ended(episode_return),
-                "length_sum": ended(episode_length),
-                **{f"{k}_sum": ended(v) for k, v in episode_info.items()},
-            }
-            rs = rs.replace(
-                env_state=env_state,
-                obs=ts.obs,
-                active=ts.active,
-                action_mask=ts.action_mask,
-                key=key,
-                episode_return=jnp.where(done, 0.0, episode_return),
-                episode_length=jnp.where(done, 0, episode_length),
-                episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
-            )
-            return rs, (transition, ts.final_obs, policy, stats)
+    def rollout_step(rs: RunnerState, _=None):
+        """One step of the rollout scan: the actor acts, the environments step."""
+        key, k_act, k_env = jax.random.split(rs.key, 3)
+        logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+        action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
+        log_prob, _ = log_prob_and_entropy(logits, action)
+        env_state, ts = env.step_batch(k_env, rs.env_state, action)
+        policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
+        transition = Trajectory(
+            obs=rs.obs,
+            active=rs.active,
+            action_mask=rs.action_mask,
+            action=action,
+            log_prob=jnp.where(rs.active, log_prob, 0.0),
+            reward=ts.reward,
+            group_reward=ts.group_reward,
+            terminated=ts.terminated,
+            truncated=ts.truncated,
+            next_active=ts.final_active,
+            critic={},
+        )
+        # Episode statistics, reduced to scalars at once (nothing piles up):
+        # sums over the episodes that ended at this step.
+        done = ts.done
+        episode_return = rs.episode_return + ts.group_reward + jnp.sum(ts.reward, axis=-1)
+        episode_length = rs.episode_length + 1
+        episode_info = {k: rs.episode_info[k] + v for k, v in ts.info.items()}
+        ended = lambda x: jnp.sum(jnp.where(done, x, 0))
+        stats = {
+            "episodes": jnp.sum(done),
+            "return_sum": ended(episode_return),
+            "length_sum": ended(episode_length),
+            **{f"{k}_sum": ended(v) for k, v in episode_info.items()},
+        }
+        rs = rs.replace(
+            env_state=env_state,
+            obs=ts.obs,
+            active=ts.active,
+            action_mask=ts.action_mask,
+            key=key,
+            episode_return=jnp.where(done, 0.0, episode_return),
+            episode_length=jnp.where(done, 0, episode_length),
+            episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
+        )
+        return rs, (transition, ts.final_obs, policy, stats)
 
+    def rollout(rs: RunnerState) -> tuple[RunnerState, Trajectory, dict]:
         critic_params = rs.params["critic"]
-        rs, (traj, next_obs, policy, stats) = jax.lax.scan(step, rs, None, length=T)
+        rs, (traj, next_obs, policy, stats) = jax.lax.scan(rollout_step, rs, None, length=T)
         # The critic's rollout outputs for the whole segment at once ([T, B, ...]),
         # with the parameters that collected it: the same numbers as evaluating it
         # inside the scan, in T times fewer, T times larger products.
@@ -324,6 +328,14 @@ def make_trainer(config: TrainConfig) -> Trainer:
         }
         return total, metrics
 
+    def minibatch_step(carry, mb, hp: HParams):
+        """One Adam step: ``carry = (params, opt_state)``, ``mb = (batch, targets,
+        advantage)`` of one minibatch -> ``(carry, metrics)``."""
+        params, opt_state = carry
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, *mb, hp)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics
+
     def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
         rs, traj, stats = rollout(rs)
         # The algorithm may refresh statistics it keeps in its critic parameters
@@ -340,13 +352,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
             )
 
-            def minibatch(carry, mb):
-                params, opt_state = carry
-                grads, metrics = jax.grad(loss_fn, has_aux=True)(params, *mb, hp)
-                updates, opt_state = tx.update(grads, opt_state, params)
-                return (optax.apply_updates(params, updates), opt_state), metrics
-
-            return jax.lax.scan(minibatch, carry, shuffled)
+            return jax.lax.scan(lambda carry, mb: minibatch_step(carry, mb, hp), carry, shuffled)
 
         key, k_epochs = jax.random.split(rs.key)
         (params, opt_state), metrics = jax.lax.scan(
@@ -363,7 +369,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         hp = config.hparams() if hp is None else hp
         return run_chunk(init(key, hp), hp, config.num_updates)
 
-    return Trainer(config, env, algo, actor, init, update, run_chunk, train)
+    return Trainer(config, env, algo, actor, init, update, run_chunk, train, rollout_step, minibatch_step)
 
 
 def make_train(config: TrainConfig):
