@@ -41,9 +41,12 @@ def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     """``x [..., K] @ w [K, N]``, with a backward pass that runs faster on XLA's CPU
     backend: the weight gradient ``x^T g`` contracts the batch axis, which XLA's CPU
     dot emitter does about 3x slower than a product of the same size contracting
-    the feature axis, unless ``x^T`` is first written out (on CPU an optimisation
-    barrier keeps XLA from folding the transpose back into the product). Same
-    values as ``x @ w`` and its usual gradient, up to float rounding."""
+    the feature axis, unless one operand is first written out transposed (on CPU an
+    optimisation barrier keeps XLA from folding the transpose back into the
+    product). The narrower of ``x [M, K]`` and ``g [M, N]`` is the one transposed:
+    ``(g^T x)^T`` for a layer with fewer outputs than inputs (a value or policy
+    head), ``x^T g`` otherwise. Same values as ``x @ w`` and its usual gradient, up
+    to float rounding."""
     return x @ w
 
 
@@ -53,10 +56,13 @@ def _matmul_fwd(x, w):
 
 def _matmul_bwd(res, g):
     x, w = res
-    x_t = x.reshape(-1, x.shape[-1]).T
+    x, dy = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
+    narrow_out = dy.shape[-1] < x.shape[-1]
+    transposed = dy.T if narrow_out else x.T
     if jax.default_backend() == "cpu":
-        x_t = jax.lax.optimization_barrier(x_t)
-    return g @ w.T, x_t @ g.reshape(-1, g.shape[-1])
+        transposed = jax.lax.optimization_barrier(transposed)
+    dw = (transposed @ x).T if narrow_out else transposed @ dy
+    return g @ w.T, dw
 
 
 matmul.defvjp(_matmul_fwd, _matmul_bwd)

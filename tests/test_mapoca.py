@@ -166,15 +166,17 @@ def test_the_critic_switches_to_leave_one_out_mixing_at_its_threshold(monkeypatc
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
-def test_matmul_has_the_gradient_of_a_plain_product_also_under_vmap():
+@pytest.mark.parametrize("n_in, n_out", [(5, 4), (5, 5), (5, 9)])  # narrower, equal, wider output
+def test_matmul_has_the_gradient_of_a_plain_product_also_under_vmap(n_in, n_out):
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(12), 3)
-    x, w = jax.random.normal(k1, (3, 7, 5)), jax.random.normal(k2, (5, 4))
-    g = jax.random.normal(k3, (3, 7, 4))
+    x, w = jax.random.normal(k1, (3, 7, n_in)), jax.random.normal(k2, (n_in, n_out))
+    g = jax.random.normal(k3, (3, 7, n_out))
     for f in (networks.matmul, jax.vmap(networks.matmul, in_axes=(0, None))):
         want = jax.grad(lambda x, w: jnp.sum(jnp.matmul(x, w) * g), argnums=(0, 1))(x, w)
         got = jax.grad(lambda x, w, f=f: jnp.sum(f(x, w) * g), argnums=(0, 1))(x, w)
         np.testing.assert_allclose(f(x, w), x @ w, rtol=1e-6)
         for a, b in zip(got, want, strict=True):
+            assert a.shape == b.shape
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
 
 
