@@ -213,6 +213,16 @@ def as_key(key: jax.Array | int, impl: str) -> jax.Array:
     return typed
 
 
+def shuffle_order(key: jax.Array, n: int) -> jax.Array:
+    """A uniformly random permutation of ``range(n)`` ``[n]``: the order of 64 random
+    bits per index, two ``uint32`` words compared in turn within one sort (ties,
+    about ``n^2 / 2^65`` likely, keep index order). ``jax.random.permutation`` gets
+    the same uniformity from two sorts of 32-bit keys; on CPU the sort is most of
+    the cost of a shuffle."""
+    words = jax.random.bits(key, (2, n), jnp.uint32)
+    return jax.lax.sort((words[0], words[1], jnp.arange(n, dtype=jnp.int32)), num_keys=2)[2]
+
+
 def make_trainer(config: TrainConfig) -> Trainer:
     env = envs.make(config.env, **dict(config.env_kwargs))
     algo = algos.make(config.algo, env, config)
@@ -347,7 +357,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
 
         def epoch(carry, key):
-            permutation = jax.random.permutation(key, T * B)
+            permutation = shuffle_order(key, T * B)
             shuffled = jax.tree.map(
                 lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
             )

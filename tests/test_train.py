@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mapoca_jax import envs
-from mapoca_jax.train import TrainConfig, main, make_train
+from mapoca_jax.train import TrainConfig, main, make_train, shuffle_order
 
 TINY = dict(total_steps=2048, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1)
 
@@ -22,6 +22,21 @@ def test_train_is_one_pure_jittable_function():
     assert int(state.update) == config.num_updates
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state.params))
     assert all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values())
+
+
+def test_minibatch_shuffle_is_a_uniform_permutation():
+    n, draws = 8, 4000
+    orders = np.asarray(jax.vmap(lambda k: shuffle_order(k, n))(jax.random.split(jax.random.key(3), draws)))
+    assert np.all(np.sort(orders, axis=1) == np.arange(n))  # every draw a permutation
+    # Where each index lands: uniform over the n positions (chi-square, 49 dof;
+    # 0.999 quantile 85.4), and the first two positions independent of each other.
+    counts = np.stack([np.bincount(np.argmax(orders == i, axis=1), minlength=n) for i in range(n)])
+    chi2 = np.sum((counts - draws / n) ** 2 / (draws / n))
+    assert chi2 < 85.4, chi2
+    pairs = np.bincount(orders[:, 0] * n + orders[:, 1], minlength=n * n).reshape(n, n)
+    assert np.all(np.diag(pairs) == 0) and pairs[~np.eye(n, dtype=bool)].min() > 0
+    big = np.asarray(shuffle_order(jax.random.key(4), 2048))
+    assert np.array_equal(np.sort(big), np.arange(2048)) and not np.array_equal(big, np.arange(2048))
 
 
 def test_cli_writes_a_complete_run_folder(tmp_path):
