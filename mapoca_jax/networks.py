@@ -45,8 +45,10 @@ def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     optimisation barrier keeps XLA from folding the transpose back into the
     product). The narrower of ``x [M, K]`` and ``g [M, N]`` is the one transposed:
     ``(g^T x)^T`` for a layer with fewer outputs than inputs (a value or policy
-    head), ``x^T g`` otherwise. Same values as ``x @ w`` and its usual gradient, up
-    to float rounding."""
+    head), ``x^T g`` for one with more (an encoder of observations); a square
+    layer's product is left to XLA, which was faster there (IPPO's update at the
+    peer-comparison settings 32.3 -> 30.6 ms). Same values as ``x @ w`` and its
+    usual gradient, up to float rounding."""
     return x @ w
 
 
@@ -57,11 +59,13 @@ def _matmul_fwd(x, w):
 def _matmul_bwd(res, g):
     x, w = res
     x, dy = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
-    narrow_out = dy.shape[-1] < x.shape[-1]
-    transposed = dy.T if narrow_out else x.T
-    if jax.default_backend() == "cpu":
-        transposed = jax.lax.optimization_barrier(transposed)
-    dw = (transposed @ x).T if narrow_out else transposed @ dy
+    barrier = jax.lax.optimization_barrier if jax.default_backend() == "cpu" else lambda y: y
+    if dy.shape[-1] < x.shape[-1]:
+        dw = (barrier(dy.T) @ x).T
+    elif dy.shape[-1] > x.shape[-1]:
+        dw = barrier(x.T) @ dy
+    else:
+        dw = x.T @ dy
     return g @ w.T, dw
 
 
