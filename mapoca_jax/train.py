@@ -214,13 +214,16 @@ def as_key(key: jax.Array | int, impl: str) -> jax.Array:
 
 
 def shuffle_order(key: jax.Array, n: int) -> jax.Array:
-    """A uniformly random permutation of ``range(n)`` ``[n]``: the order of 64 random
-    bits per index, two ``uint32`` words compared in turn within one sort (ties,
-    about ``n^2 / 2^65`` likely, keep index order). ``jax.random.permutation`` gets
-    the same uniformity from two sorts of 32-bit keys; on CPU the sort is most of
-    the cost of a shuffle."""
-    words = jax.random.bits(key, (2, n), jnp.uint32)
-    return jax.lax.sort((words[0], words[1], jnp.arange(n, dtype=jnp.int32)), num_keys=2)[2]
+    """A random permutation of ``range(n)`` ``[n]``: the descending order of ``n``
+    random 30-bit keys, found with ``lax.top_k``. Each key is written as the bits of
+    a float in ``[2^-126, 4)`` (normal and finite, so the order of the floats is the
+    order of the bits). Two equal keys, about ``n^2 / 2^31`` likely per shuffle
+    (0.2% for 2048), keep their index order; otherwise every order is equally
+    likely. On XLA's CPU backend ``top_k`` is a library call about 15x faster than
+    the sort ``jax.random.permutation`` uses (2 rounds of 32-bit keys)."""
+    bits = jax.random.bits(key, (n,), jnp.uint32)
+    keys = jax.lax.bitcast_convert_type((bits >> 2) + jnp.uint32(0x00800000), jnp.float32)
+    return jax.lax.top_k(keys, n)[1]
 
 
 def make_trainer(config: TrainConfig) -> Trainer:
