@@ -25,6 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mapoca_jax import envs
+from mapoca_jax.algos.common import sample_categorical
 
 # policy(key, obs [..., A, D], action_mask [..., A, U]) -> actions [..., A]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -110,7 +111,7 @@ def load_actor(run_dir: str):
 def actor_policy(trainer, actor_params, greedy: bool) -> Policy:
     def policy(key, obs, action_mask):
         logits = trainer.actor.apply(actor_params, obs, action_mask)
-        return jnp.argmax(logits, -1) if greedy else jax.random.categorical(key, logits)
+        return jnp.argmax(logits, -1) if greedy else sample_categorical(key, logits)
 
     return policy
 

@@ -51,6 +51,7 @@ from mapoca_jax.algos.common import (
     masked_mean,
     normalize,
     ppo_policy_loss,
+    sample_categorical,
 )
 from mapoca_jax.networks import Actor
 
@@ -269,7 +270,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         """One step of the rollout scan: the actor acts, the environments step."""
         key, k_act, k_env = jax.random.split(rs.key, 3)
         logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
-        action = jnp.where(rs.active, jax.random.categorical(k_act, logits), 0)
+        action = jnp.where(rs.active, sample_categorical(k_act, logits), 0)
         log_prob, _ = log_prob_and_entropy(logits, action)
         env_state, ts = env.step_batch(k_env, rs.env_state, action)
         policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions

@@ -184,6 +184,39 @@ def _with_value_norm(params, mu=0.7, sigma=2.0):
     return {**params, "value_norm": {"m1": mu, "m2": sigma**2 + mu**2, "weight": 1.0}}
 
 
+def test_sampled_actions_follow_the_softmax_and_never_a_masked_one(monkeypatch):
+    M = -1e9  # networks.MASKED_LOGIT
+    logits = jnp.array(
+        [
+            [0.5, -1.0, 2.0, 0.0, 1.0],  # all available
+            [M, 3.0, M, -3.0, M],  # first, middle and last masked
+            [M, M, M, M, 7.0],  # one action left
+            [9.0, M, M, M, M],  # one action left, the first
+            [-8.0, 8.0, -8.0, M, M],  # a rare action beside a masked tail
+        ]
+    )
+    draws = 20000
+    keys = jax.random.split(jax.random.key(5, impl="unsafe_rbg"), draws)
+    actions = np.asarray(jax.jit(jax.vmap(lambda k: common.sample_categorical(k, logits)))(keys))
+    assert actions.shape == (draws, 5) and actions.dtype == np.int32
+    p = np.asarray(jax.nn.softmax(logits, axis=-1))
+    for row in range(5):
+        counts = np.bincount(actions[:, row], minlength=5)
+        assert np.all(counts[p[row] == 0] == 0), (row, counts)  # masked: never
+        live = p[row] > 1e-3
+        if live.sum() > 1:  # chi-square over the likely actions; 0.999 quantiles
+            expected = draws * p[row][live]
+            chi2 = np.sum((counts[live] - expected) ** 2 / expected)
+            assert chi2 < {2: 10.8, 3: 13.8, 5: 18.5}[int(live.sum())], (row, counts, expected)
+    # The extreme uniform draws, 0 and the largest float below 1, land on the first
+    # and the last available action.
+    available = np.asarray(logits) > M / 2
+    first, last = available.argmax(-1), 4 - available[:, ::-1].argmax(-1)
+    for u, want in ((0.0, first), (float(np.nextafter(np.float32(1), np.float32(0))), last)):
+        monkeypatch.setattr(jax.random, "uniform", lambda key, shape, u=u: jnp.full(shape, u, jnp.float32))
+        np.testing.assert_array_equal(common.sample_categorical(keys[0], logits), want)
+
+
 def test_critic_losses_by_hand():
     batch, tgt = _minibatch(jax.random.PRNGKey(3))
     hp = _hparams(vf_coef=0.5)
