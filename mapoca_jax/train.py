@@ -220,8 +220,9 @@ def shuffle_order(key: jax.Array, n: int) -> jax.Array:
     a float in ``[2^-126, 4)`` (normal and finite, so the order of the floats is the
     order of the bits). Two equal keys, about ``n^2 / 2^31`` likely per shuffle
     (0.2% for 2048), are put in an order ``top_k`` chooses, not at random;
-    otherwise every order is equally likely. On XLA's CPU backend ``top_k`` is a library call about 15x faster than
-    the sort ``jax.random.permutation`` uses (2 rounds of 32-bit keys)."""
+    otherwise every order is equally likely. On XLA's CPU backend ``top_k`` is a
+    library call about 15x faster than the sort ``jax.random.permutation`` uses (2
+    rounds of 32-bit keys)."""
     bits = jax.random.bits(key, (n,), jnp.uint32)
     keys = jax.lax.bitcast_convert_type((bits >> 2) + jnp.uint32(0x00800000), jnp.float32)
     return jax.lax.top_k(keys, n)[1]
