@@ -31,7 +31,6 @@ import jax
 import jax.numpy as jnp
 from bench_util import UpdateRunner, machine, matmul_peak, write_table
 
-from mapoca_jax.algos.common import Trajectory
 from mapoca_jax.train import TrainConfig, make_trainer
 
 
@@ -52,24 +51,11 @@ def loop_bodies(config: TrainConfig):
 
     rollout_c = jax.jit(trainer.rollout_step).lower(state).compile()
 
-    # A minibatch of M env-steps with the trajectory's shapes (first observations of M
-    # environments; the values do not change the FLOP count).
+    # A minibatch of M env-steps shaped like the rollout step's transitions (zeros:
+    # the values do not change the FLOP count).
     A = env.num_agents
-    k = jax.random.PRNGKey(1)
-    _, ts = jax.vmap(env.reset)(jax.random.split(k, M))
-    batch = Trajectory(
-        obs=ts.obs,
-        active=ts.active,
-        action_mask=ts.action_mask,
-        action=jnp.zeros((M, A), jnp.int32),
-        log_prob=jnp.zeros((M, A)),
-        reward=ts.reward,
-        group_reward=ts.group_reward,
-        terminated=ts.terminated,
-        truncated=ts.truncated,
-        next_active=ts.active,
-        critic={},
-    )
+    transition = jax.eval_shape(trainer.rollout_step, state)[1][0]  # [B, ...] shapes
+    batch = jax.tree.map(lambda x: jnp.zeros((M,) + x.shape[1:], x.dtype), transition)
     targets = {"group_return": jnp.zeros((M,)), "agent_return": jnp.zeros((M, A))}
     advantage = jnp.zeros((M, A))
     carry = (state.params, state.opt_state)
