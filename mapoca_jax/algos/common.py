@@ -137,7 +137,10 @@ def sample_categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
     for j in range(1, logits.shape[-1]):
         cdf.append(cdf[-1] + p[..., j])
     t = jax.random.uniform(key, logits.shape[:-1]) * cdf[-1]
-    return sum((c <= t).astype(jnp.int32) for c in cdf[:-1]) + jnp.zeros(t.shape, jnp.int32)
+    action = jnp.zeros(t.shape, jnp.int32)
+    for c in cdf[:-1]:
+        action += (c <= t).astype(jnp.int32)
+    return action
 
 
 def ppo_policy_loss(
