@@ -301,19 +301,19 @@ class ResidualSelfAttention(nn.Module):
         shift = jax.lax.stop_gradient(
             jnp.maximum(jnp.where(j_is_top, second[..., None, :, :], first[..., None, :, :]), added)
         )
-        e_rest = jnp.exp(second[..., None, :, :] - shift)
+        e_others = jnp.exp(second[..., None, :, :] - shift)  # rescales the rest's sums
         e_added = jnp.exp(added - shift)
         # With j not the top key: add the top key back, take key j out of the rest.
         e_top = jnp.exp(jnp.where(j_is_top, MASKED_SCORE, s_top[..., None, :, :] - shift))
         e_removed = jnp.exp(jnp.where(j_is_top, MASKED_SCORE, removed - shift))
         ex = lambda e: e[..., None]
         numerator = (
-            ex(e_rest) * n_rest[..., None, :, :, :]
+            ex(e_others) * n_rest[..., None, :, :, :]
             + ex(e_added) * v0[..., :, None, :, :]
             + ex(e_top) * v_top[..., None, :, :, :]
             - ex(e_removed) * v1[..., :, None, :, :]
         )
-        denominator = e_rest * z_rest[..., None, :, :] + e_added + e_top - e_removed
+        denominator = e_others * z_rest[..., None, :, :] + e_added + e_top - e_removed
         mixed_other = numerator / ex(jnp.maximum(denominator, 1e-30))  # [..., j, n, heads, d]
 
         mixed = jnp.where(eye[..., None], mixed_self[..., :, None, :, :], mixed_other)
