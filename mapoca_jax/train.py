@@ -179,8 +179,9 @@ class RunnerState:
 class Trainer(NamedTuple):
     """The pure functions of a run: ``init(key, hp)``, ``update(state, hp)``,
     ``run_chunk(state, hp, n)`` (n updates, metrics stacked ``[n]``) and
-    ``train(key, hp)`` (the whole run); and the two loop bodies of an update,
-    ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone)."""
+    ``train(key, hp)`` (the whole run); ``rollout(state)`` (one segment with the
+    critic's outputs, as an update collects it); and the two loop bodies of an
+    update, ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone)."""
 
     config: TrainConfig
     env: envs.Env
@@ -190,6 +191,7 @@ class Trainer(NamedTuple):
     update: Any
     run_chunk: Any
     train: Any
+    rollout: Any  # ``state -> (state, trajectory [T, B, ...], episode stats)``
     rollout_step: Any  # the rollout scan's body, ``(state, None) -> (state, outputs)``
     minibatch_step: Any  # ``((params, opt_state), (batch, targets, advantage), hp)``
 
@@ -384,7 +386,9 @@ def make_trainer(config: TrainConfig) -> Trainer:
         hp = config.hparams() if hp is None else hp
         return run_chunk(init(key, hp), hp, config.num_updates)
 
-    return Trainer(config, env, algo, actor, init, update, run_chunk, train, rollout_step, minibatch_step)
+    return Trainer(
+        config, env, algo, actor, init, update, run_chunk, train, rollout, rollout_step, minibatch_step
+    )
 
 
 def make_train(config: TrainConfig):

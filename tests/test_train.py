@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mapoca_jax import envs
-from mapoca_jax.train import TrainConfig, main, make_train, shuffle_order
+from mapoca_jax.train import TrainConfig, main, make_train, make_trainer, shuffle_order
 
 TINY = dict(total_steps=2048, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1)
 
@@ -22,6 +22,24 @@ def test_train_is_one_pure_jittable_function():
     assert int(state.update) == config.num_updates
     assert all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(state.params))
     assert all(np.all(np.isfinite(np.asarray(v))) for v in metrics.values())
+
+
+@pytest.mark.parametrize("algo", ["mapoca", "mappo", "ippo", "coma"])
+def test_rollout_critic_outputs_equal_the_critic_on_each_step(algo):
+    """The trainer evaluates the critic once on the whole ``[T, B]`` segment after
+    the scan; that must give each step's outputs, in the right place."""
+    trainer = make_trainer(TrainConfig(algo=algo, **TINY))
+    state = trainer.init(jax.random.PRNGKey(5), trainer.config.hparams())
+    _, traj, _ = jax.jit(trainer.rollout)(state)
+    _, (steps, next_obs, policy, _) = jax.lax.scan(trainer.rollout_step, state, None, length=16)
+    per_step = jax.jit(trainer.algo.rollout)
+    params = state.params["critic"]
+    for t in (0, 7, 15):
+        inputs = (steps.obs, steps.action, steps.active, next_obs, steps.next_active, policy)
+        want = per_step(params, *(x[t] for x in inputs))
+        assert set(want) == set(traj.critic)
+        for key, value in want.items():
+            np.testing.assert_allclose(traj.critic[key][t], value, rtol=1e-5, atol=1e-5, err_msg=key)
 
 
 def test_minibatch_shuffle_is_a_uniform_permutation():
