@@ -138,15 +138,18 @@ class DungeonEscape(core.Env):
     def _reset(self, key: jax.Array) -> DungeonState:
         p = self.params
         A, D, S = self.num_agents, self.num_dragons, p.size
-        k_ax, k_ay, k_dx, k_dy, k_speed = jax.random.split(key, 5)
-        agent_pos = jnp.stack(
-            [jax.random.randint(k_ax, (A,), 0, 2), jax.random.randint(k_ay, (A,), 0, S)], axis=-1
-        )
+        # Every draw of a reset from one call: under a vmap with the RBG keys the
+        # trainer uses, each random call is an RngBitGenerator call of its own, and a
+        # key split plus four randint calls (two draws each) made resetting 64
+        # environments cost 173 us, against 8 us now. A uniform u on [0, 1) gives the
+        # cell floor(n u), uniform over n cells up to the 2^-23 grid of u.
+        u = jax.random.uniform(key, (2 * A + 2 * D + 1,))
+        cell = lambda u, n: jnp.minimum(jnp.floor(u * n).astype(jnp.int32), n - 1)
+        agent_pos = jnp.stack([cell(u[:A], 2), cell(u[A : 2 * A], S)], axis=-1)
         mid = S // 2
-        dragon_pos = jnp.stack(
-            [jax.random.randint(k_dx, (D,), mid - 1, mid + 1), jax.random.randint(k_dy, (D,), 0, S)], axis=-1
-        )
-        speed = jax.random.uniform(k_speed, (), minval=p.dragon_speed_min, maxval=p.dragon_speed_max)
+        u = u[2 * A :]
+        dragon_pos = jnp.stack([mid - 1 + cell(u[:D], 2), cell(u[D : 2 * D], S)], axis=-1)
+        speed = p.dragon_speed_min + u[2 * D] * (p.dragon_speed_max - p.dragon_speed_min)
         return DungeonState(
             agent_pos=agent_pos.astype(jnp.int32),
             alive=jnp.ones((A,), bool),
