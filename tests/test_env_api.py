@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mapoca_jax import envs
+from mapoca_jax.envs import core
 
 
 @functools.cache
@@ -23,7 +24,7 @@ def _runner(name: str, steps: int, num_envs: int, how: str = "step"):
             return env.step_batch(key, state, actions)
         # What step_batch must equal: every env steps with keys[0, b] and, where its
         # episode ended, restarts from reset(keys[1, b]), as `step` itself does.
-        keys = jax.random.split(key, (2, num_envs))
+        keys = core.split_keys(key, (2, num_envs))
         state, ts = jax.vmap(env.step_no_reset)(keys[0], state, actions)
         fresh, fresh_ts = jax.vmap(env.reset)(keys[1])
         pick = lambda f, s: jnp.where(ts.done.reshape((-1,) + (1,) * (s.ndim - 1)), f, s)
@@ -52,11 +53,13 @@ def _runner(name: str, steps: int, num_envs: int, how: str = "step"):
     return jax.jit(run)
 
 
-def _rollout(name: str, seed: int, steps: int, num_envs: int = 16, how: str = "step"):
+def _rollout(name: str, seed: int, steps: int, num_envs: int = 16, how: str = "step", impl=None):
     """Random (masked) actions: the first TimeStep and the stacked ``[steps, B, ...]``
     TimeSteps, episode clocks and who acted at each step; ``how`` the batch steps:
-    ``vmap(env.step)``, ``env.step_batch`` or the reference that step_batch must equal."""
-    return _runner(name, steps, num_envs, how)(jax.random.PRNGKey(seed))
+    ``vmap(env.step)``, ``env.step_batch`` or the reference that step_batch must equal.
+    The key is a legacy ``PRNGKey`` unless ``impl`` names a typed key's PRNG."""
+    key = jax.random.PRNGKey(seed) if impl is None else jax.random.key(seed, impl=impl)
+    return _runner(name, steps, num_envs, how)(key)
 
 
 @pytest.mark.parametrize("name", envs.names())
@@ -104,11 +107,12 @@ def test_same_key_same_episode(name):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.parametrize("impl", [None, "unsafe_rbg"])
 @pytest.mark.parametrize("name", envs.names())
-def test_step_batch_equals_stepping_and_resetting_each_env(name):
+def test_step_batch_equals_stepping_and_resetting_each_env(name, impl):
     steps = envs.make(name).max_steps + 10  # past the first time limit: every env resets
-    a = _rollout(name, 5, steps=steps, num_envs=4, how="reference")
-    b = _rollout(name, 5, steps=steps, num_envs=4, how="step_batch")
+    a = _rollout(name, 5, steps=steps, num_envs=4, how="reference", impl=impl)
+    b = _rollout(name, 5, steps=steps, num_envs=4, how="step_batch", impl=impl)
     ts = a[1][0]
     assert np.any(np.asarray(ts.done)) and not np.all(np.asarray(ts.done))  # both branches taken
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
@@ -144,3 +148,20 @@ def test_render_returns_an_rgb_frame(name):
     state, _ = env.reset(jax.random.PRNGKey(0))
     frame = env.render(state)
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+
+
+@pytest.mark.parametrize("impl", ["threefry2x32", "rbg", "unsafe_rbg"])
+def test_split_keys_gives_distinct_keys_of_the_same_prng(impl):
+    key = jax.random.key(7, impl=impl)
+    keys = core.split_keys(key, (2, 64))
+    assert keys.shape == (2, 64) and str(jax.random.key_impl(keys)) == impl
+    data = np.asarray(jax.random.key_data(keys)).reshape(128, -1)
+    assert len(np.unique(data, axis=0)) == 128
+    assert not np.any(np.all(data == np.asarray(jax.random.key_data(key)), axis=1))
+    if impl != "unsafe_rbg":  # the others keep jax.random.split
+        np.testing.assert_array_equal(
+            data, np.asarray(jax.random.key_data(jax.random.split(key, (2, 64)))).reshape(128, -1)
+        )
+    # Draws from different keys differ (no two streams alike in their first words).
+    draws = np.asarray(jax.vmap(lambda k: jax.random.bits(k, (4,), jnp.uint32))(keys.reshape(-1)))
+    assert len(np.unique(draws, axis=0)) == 128

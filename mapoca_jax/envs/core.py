@@ -143,7 +143,7 @@ class Env:
     def step_batch(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
         """One step of ``B`` environments (batched ``state``, ``actions [B, A]``) from
         one key: environment ``b`` steps with ``keys[0, b]`` and, if its episode
-        ended, restarts from ``reset(keys[1, b])``, ``keys = split(key, (2, B))``.
+        ended, restarts from ``reset(keys[1, b])``, ``keys = split_keys(key, (2, B))``.
 
         Equal to ``step`` on every environment except for how the keys are made, and
         cheaper: the fresh episodes are drawn only at steps where some episode of
@@ -151,7 +151,7 @@ class Env:
         reset at every step and selects it), and the keys come from one split.
         (Under a further ``vmap`` the cond becomes a select and both branches run.)"""
         B = actions.shape[0]
-        keys = jax.random.split(key, (2, B))
+        keys = split_keys(key, (2, B))
         state, ts = jax.vmap(self.step_no_reset)(keys[0], state, actions)
         done = ts.done  # [B]
 
@@ -210,6 +210,19 @@ _REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
 # Names with this prefix are JaxMARL environments (``jaxmarl:SMAX``), built by
 # :mod:`mapoca_jax.envs.jaxmarl_adapter` with the keyword arguments of ``jaxmarl.make``.
 JAXMARL_PREFIX = "jaxmarl:"
+
+
+def split_keys(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
+    """``jax.random.split(key, shape)``, except for ``unsafe_rbg`` keys, whose keys
+    are the next words of the generator's output instead. That key type's own split
+    draws ten times the words it keeps (every tenth) and cost 33 us for 128 keys on
+    CPU, against 2.8 us here; neither way carries an independence guarantee for it.
+    (For ``threefry2x32`` and ``rbg`` keys the split is the cheaper, and is kept.)"""
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if not typed or str(jax.random.key_impl(key)) != "unsafe_rbg":
+        return jax.random.split(key, shape)
+    words = jax.random.bits(key, tuple(shape) + jax.random.key_data(key).shape, jnp.uint32)
+    return jax.random.wrap_key_data(words, impl="unsafe_rbg")
 
 
 def _restart_where(done: jax.Array, fresh: Any, fresh_view: tuple, state: Any, ts: TimeStep):
