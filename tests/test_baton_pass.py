@@ -138,6 +138,32 @@ def test_reset_layout():
     assert np.all(np.sort(flat, 1)[:, 1:] != np.sort(flat, 1)[:, :-1]), "four distinct cells"
     assert np.all((cells >= 0) & (cells < 7))
     assert len(np.unique(flat[:, 1])) == 49, "the button can be anywhere"
+    # Each of the four cells uniform over the 49 (48 dof: 0.999 quantile 84.0).
+    for role in range(4):
+        counts = np.bincount(flat[:, role], minlength=49)
+        assert np.sum((counts - 4096 / 49) ** 2 / (4096 / 49)) < 84.0, (role, counts)
+
+
+def test_spawn_cell_is_uniform_over_the_free_ring_cells():
+    """A new agent lands on a ring cell around the button, inside the grid, never on
+    the food or the exit, each such cell equally often."""
+    base = jitted(ENV, "reset")(jax.random.PRNGKey(0))[0]
+    # Button next to the left wall, the food and the exit on its ring of radius 2.
+    s = base.replace(button_pos=jnp.array([1, 3]), food_pos=jnp.array([3, 3]), exit_pos=jnp.array([0, 5]))
+    keys = jax.random.split(jax.random.key(4, impl="unsafe_rbg"), 6000)
+    cells = np.asarray(jax.jit(jax.vmap(lambda k: ENV._spawn_cell(k, s)))(keys))
+    d = ENV.params.spawn_distance
+    allowed = {
+        (1 + dx, 3 + dy)
+        for dx in range(-d, d + 1)
+        for dy in range(-d, d + 1)
+        if max(abs(dx), abs(dy)) == d and 0 <= 1 + dx < 7 and 0 <= 3 + dy < 7
+    } - {(3, 3), (0, 5)}
+    seen = [tuple(c) for c in cells]
+    assert len(allowed) == 9 and set(seen) == allowed
+    counts = np.array([seen.count(c) for c in sorted(allowed)])
+    expected = len(seen) / len(allowed)
+    assert np.sum((counts - expected) ** 2 / expected) < 26.1, counts  # 8 dof: 0.999 quantile
 
 
 def test_jit_and_vmap_reset_step():

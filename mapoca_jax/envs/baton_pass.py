@@ -108,7 +108,7 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
-from mapoca_jax.envs.grid import MOVES
+from mapoca_jax.envs.grid import MOVES, uniform_index
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,7 +182,7 @@ class BatonPass(core.Env):
             # four distinct cells (food, button, exit, first agent), drawn one after
             # another without replacement: the j-th is the r_j-th still free cell.
             N = S * S
-            ranks = jax.random.randint(key, (4,), 0, jnp.arange(N, N - 4, -1))
+            ranks = uniform_index(jax.random.uniform(key, (4,)), jnp.arange(N, N - 4, -1))
             cells = [ranks[0]]
             for j in range(1, 4):
                 c = ranks[j]
@@ -214,7 +214,7 @@ class BatonPass(core.Env):
         cand = s.button_pos + self._ring  # [K, 2]
         ok = jnp.all((cand >= 0) & (cand < self.params.size), -1)
         ok = ok & ~jnp.all(cand == s.food_pos, -1) & ~jnp.all(cand == s.exit_pos, -1)
-        r = jax.random.randint(key, (), 0, jnp.sum(ok))
+        r = uniform_index(jax.random.uniform(key, ()), jnp.sum(ok))
         return cand[jnp.argmax(jnp.cumsum(ok) > r)]
 
     def _transition(self, key: jax.Array, s: BatonPassState, actions: jax.Array) -> core.Transition:

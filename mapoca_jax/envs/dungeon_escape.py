@@ -71,7 +71,7 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
-from mapoca_jax.envs.grid import MOVES, wall_distances
+from mapoca_jax.envs.grid import MOVES, uniform_index, wall_distances
 
 
 @dataclasses.dataclass(frozen=True)
@@ -138,17 +138,14 @@ class DungeonEscape(core.Env):
     def _reset(self, key: jax.Array) -> DungeonState:
         p = self.params
         A, D, S = self.num_agents, self.num_dragons, p.size
-        # Every draw of a reset from one call: under a vmap with the RBG keys the
-        # trainer uses, each random call is an RngBitGenerator call of its own, and a
-        # key split plus four randint calls (two draws each) made resetting 64
-        # environments cost 173 us, against 8 us now. A uniform u on [0, 1) gives the
-        # cell floor(n u), uniform over n cells up to the 2^-23 grid of u.
+        # Every draw of a reset from one uniform call (see grid.uniform_index): with a
+        # key split and four randint calls, resetting 64 environments under the
+        # trainer's vmap took 173 us, against 8 us now.
         u = jax.random.uniform(key, (2 * A + 2 * D + 1,))
-        cell = lambda u, n: jnp.minimum(jnp.floor(u * n).astype(jnp.int32), n - 1)
-        agent_pos = jnp.stack([cell(u[:A], 2), cell(u[A : 2 * A], S)], axis=-1)
+        agent_pos = jnp.stack([uniform_index(u[:A], 2), uniform_index(u[A : 2 * A], S)], axis=-1)
         mid = S // 2
         u = u[2 * A :]
-        dragon_pos = jnp.stack([mid - 1 + cell(u[:D], 2), cell(u[D : 2 * D], S)], axis=-1)
+        dragon_pos = jnp.stack([mid - 1 + uniform_index(u[:D], 2), uniform_index(u[D : 2 * D], S)], axis=-1)
         speed = p.dragon_speed_min + u[2 * D] * (p.dragon_speed_max - p.dragon_speed_min)
         return DungeonState(
             agent_pos=agent_pos.astype(jnp.int32),
