@@ -76,6 +76,13 @@ class Checkpointer:
             self._manager = ocp.CheckpointManager(self.directory, options=options)
         return self._manager
 
+    def close(self) -> None:
+        """Close orbax's checkpoint manager (its threads would outlive the run and
+        report errors from a closed event loop at garbage collection)."""
+        if self._manager is not None:
+            self._manager.close()
+            self._manager = None
+
     def steps(self) -> list[int]:
         """Updates at which a complete checkpoint exists, oldest first."""
         if not os.path.isdir(self.directory):

@@ -104,7 +104,10 @@ def load_actor(run_dir: str):
         ckpt = checkpoint.Checkpointer(os.path.join(run_dir, "checkpoints"))
         if not ckpt.steps():
             raise ValueError(f"no parameters in {run_dir}: neither params.msgpack nor a checkpoint")
-        params = ckpt.restore(template, config)[0].params
+        try:
+            params = ckpt.restore(template, config)[0].params
+        finally:
+            ckpt.close()
     return trainer, params["actor"]
 
 

@@ -652,6 +652,16 @@ def run(config: TrainConfig, out: str, quiet: bool = False, resume: bool = False
     With ``config.devices`` other than 1 the environment batch is sharded over a
     device mesh (``mapoca_jax.distributed``); with several processes every process
     calls ``run`` and only process 0 writes files."""
+    ckpt = checkpoint.Checkpointer(os.path.join(out, "checkpoints"), keep=config.keep_checkpoints)
+    try:
+        return _run(config, out, quiet, resume, ckpt)
+    finally:
+        ckpt.close()  # orbax's threads would otherwise outlive the run
+
+
+def _run(
+    config: TrainConfig, out: str, quiet: bool, resume: bool, ckpt: checkpoint.Checkpointer
+) -> list[dict[str, float]]:
     from tqdm import tqdm
 
     from mapoca_jax import plot
@@ -660,7 +670,6 @@ def run(config: TrainConfig, out: str, quiet: bool = False, resume: bool = False
     hp = config.hparams()
     primary = jax.process_index() == 0
     quiet = quiet or not primary
-    ckpt = checkpoint.Checkpointer(os.path.join(out, "checkpoints"), keep=config.keep_checkpoints)
     metrics_path = os.path.join(out, "metrics.csv")
 
     t0 = time.perf_counter()
