@@ -114,7 +114,7 @@ def load_actor(run_dir: str):
 def actor_policy(trainer, actor_params, greedy: bool) -> Policy:
     def policy(key, obs, action_mask):
         logits = trainer.actor.apply(actor_params, obs, action_mask)
-        return jnp.argmax(logits, -1) if greedy else sample_categorical(key, logits)
+        return jnp.argmax(logits, -1) if greedy else sample_categorical(key, jax.nn.softmax(logits, -1))
 
     return policy
 

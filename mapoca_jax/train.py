@@ -273,10 +273,10 @@ def make_trainer(config: TrainConfig) -> Trainer:
         """One step of the rollout scan: the actor acts, the environments step."""
         key, k_act, k_env = jax.random.split(rs.key, 3)
         logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
-        action = jnp.where(rs.active, sample_categorical(k_act, logits), 0)
+        policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
+        action = jnp.where(rs.active, sample_categorical(k_act, policy), 0)
         log_prob, _ = log_prob_and_entropy(logits, action)
         env_state, ts = env.step_batch(k_env, rs.env_state, action)
-        policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
         transition = Trajectory(
             obs=rs.obs,
             active=rs.active,

@@ -197,7 +197,9 @@ def test_sampled_actions_follow_the_softmax_and_never_a_masked_one(monkeypatch):
     )
     draws = 20000
     keys = jax.random.split(jax.random.key(5, impl="unsafe_rbg"), draws)
-    actions = np.asarray(jax.jit(jax.vmap(lambda k: common.sample_categorical(k, logits)))(keys))
+    actions = np.asarray(
+        jax.jit(jax.vmap(lambda k: common.sample_categorical(k, jax.nn.softmax(logits, -1))))(keys)
+    )
     assert actions.shape == (draws, 5) and actions.dtype == np.int32
     p = np.asarray(jax.nn.softmax(logits, axis=-1))
     for row in range(5):
@@ -214,7 +216,7 @@ def test_sampled_actions_follow_the_softmax_and_never_a_masked_one(monkeypatch):
     first, last = available.argmax(-1), 4 - available[:, ::-1].argmax(-1)
     for u, want in ((0.0, first), (float(np.nextafter(np.float32(1), np.float32(0))), last)):
         monkeypatch.setattr(jax.random, "uniform", lambda key, shape, u=u: jnp.full(shape, u, jnp.float32))
-        np.testing.assert_array_equal(common.sample_categorical(keys[0], logits), want)
+        np.testing.assert_array_equal(common.sample_categorical(keys[0], jax.nn.softmax(logits, -1)), want)
 
 
 def test_critic_losses_by_hand():

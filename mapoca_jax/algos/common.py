@@ -122,8 +122,9 @@ def log_prob_and_entropy(logits: jax.Array, actions: jax.Array) -> tuple[jax.Arr
     return chosen, entropy
 
 
-def sample_categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
-    """Actions ``[...]`` drawn from ``softmax(logits [..., U])`` by inverting the CDF.
+def sample_categorical(key: jax.Array, probs: jax.Array) -> jax.Array:
+    """Actions ``[...]`` drawn from the distributions ``probs [..., U]`` (a policy,
+    ``softmax`` of the actor's logits) by inverting the CDF.
 
     With ``c_j = p_0 + ... + p_j`` summed in order (so ``c`` never decreases and an
     action of probability 0 adds exactly 0) and ``t = u c_{U-1}``, ``u ~ U[0, 1)``,
@@ -132,11 +133,10 @@ def sample_categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
     also for ``u`` at its largest value. Same distribution as
     ``jax.random.categorical`` (a Gumbel argmax), whose variadic argmax is the
     slowest kernel of a small rollout step on XLA's CPU backend."""
-    p = jax.nn.softmax(logits, axis=-1)
-    cdf = [p[..., 0]]
-    for j in range(1, logits.shape[-1]):
-        cdf.append(cdf[-1] + p[..., j])
-    t = jax.random.uniform(key, logits.shape[:-1]) * cdf[-1]
+    cdf = [probs[..., 0]]
+    for j in range(1, probs.shape[-1]):
+        cdf.append(cdf[-1] + probs[..., j])
+    t = jax.random.uniform(key, probs.shape[:-1]) * cdf[-1]
     action = jnp.zeros(t.shape, jnp.int32)
     for c in cdf[:-1]:
         action += (c <= t).astype(jnp.int32)
