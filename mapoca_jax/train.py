@@ -114,6 +114,10 @@ class TrainConfig:
 
     def validate(self) -> None:
         """Raise ``ValueError`` with one line saying what is wrong and what is allowed."""
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, float) and not math.isfinite(value):
+                raise ValueError(f"{field.name} must be a finite number, got {value}")
         envs.make(self.env, **dict(self.env_kwargs))  # unknown env or parameter: ValueError
         if self.algo not in algos.names():
             raise ValueError(f"unknown algo {self.algo!r}; choose one of: {', '.join(algos.names())}")
@@ -536,16 +540,58 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
     return TrainConfig(**values, env_kwargs=_parse_env_kwargs(args.env_kw))
 
 
+def config_from_dict(raw: Any, where: str = "config") -> TrainConfig:
+    """A ``TrainConfig`` from JSON-style data (a run folder's ``config.json``),
+    checked field by field: an object with exactly ``TrainConfig``'s keys, each of
+    the type of its default (an integer for an int, a finite number for a float,
+    a string for a string) and ``env_kwargs`` an object of plain values. Nothing
+    is built from it here; ``validate()`` checks the values. ``ValueError`` (one
+    line, naming ``where`` and the field) otherwise."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"{where}: expected a JSON object, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    unknown, missing = sorted(set(raw) - set(fields)), sorted(set(fields) - set(raw))
+    if unknown or missing:
+        parts = [f"unknown key(s) {', '.join(unknown)}"] * bool(unknown)
+        parts += [f"missing key(s) {', '.join(missing)}"] * bool(missing)
+        raise ValueError(f"{where}: {'; '.join(parts)}")
+    defaults = TrainConfig()
+    values: dict[str, Any] = {}
+    for name, value in raw.items():
+        if name == "env_kwargs":
+            if not isinstance(value, dict):
+                raise ValueError(f"{where}: env_kwargs must be an object, got {type(value).__name__}")
+            values[name] = tuple(sorted(value.items()))
+            continue
+        values[name] = _typed(where, name, value, type(getattr(defaults, name)))
+    return TrainConfig(**values)
+
+
+def _typed(where: str, name: str, value: Any, kind: type) -> Any:
+    """``value`` if it is of the field type ``kind`` (ints are welcome as floats)."""
+    is_number = isinstance(value, int | float) and not isinstance(value, bool)
+    ok = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: is_number and math.isfinite(value),
+        str: isinstance(value, str),
+    }[kind]
+    if not ok:
+        want = {bool: "true or false", int: "an integer", float: "a finite number", str: "a string"}[kind]
+        raise ValueError(f"{where}: {name} must be {want}, got {json.dumps(value)}")
+    return kind(value)
+
+
 def load_config(run_dir: str) -> TrainConfig:
-    """The ``TrainConfig`` stored in ``run_dir/config.json`` (ValueError if unusable)."""
+    """The ``TrainConfig`` stored in ``run_dir/config.json``, read as untrusted input
+    (:func:`config_from_dict`); ValueError if unusable."""
     path = os.path.join(run_dir, "config.json")
     try:
         with open(path) as f:
             raw = json.load(f)
-        raw["env_kwargs"] = tuple(sorted(raw.get("env_kwargs", {}).items()))
-        return TrainConfig(**raw)
-    except (OSError, json.JSONDecodeError, TypeError, AttributeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise ValueError(f"cannot read the run's config {path}: {err}") from None
+    return config_from_dict(raw, path)
 
 
 def enable_compile_cache(directory: str | None) -> None:
@@ -886,6 +932,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = dataclasses.replace(
                 config, **{k: getattr(args, k) for k in checkpoint.MAY_CHANGE if k in given}
             )
+            config.validate()  # before anything else reads the folder
             out = args.resume
             if not checkpoint.Checkpointer(os.path.join(out, "checkpoints")).steps():
                 raise ValueError(f"--resume: no checkpoint in {os.path.join(out, 'checkpoints')}")

@@ -286,8 +286,12 @@ def test_unknown_names_and_parameters_are_value_errors():
         envs.make("jaxmarl:Nope")
     with pytest.raises(ValueError, match="unknown SMAX scenario '9z'.*3m"):
         envs.make("jaxmarl:SMAX", scenario="9z")
-    with pytest.raises(ValueError, match="invalid parameter.*valid:.*scenario"):
+    with pytest.raises(ValueError, match="unknown parameter.*scenarion.*valid:.*scenario"):
         envs.make("jaxmarl:HeuristicEnemySMAX", scenarion="3m")
+    # MPE's tasks take **kwargs (passed on to SimpleMPE): a misspelt name is still caught
+    with pytest.raises(ValueError, match="unknown parameter.*num_agent for.*valid:.*num_agents"):
+        envs.make("jaxmarl:MPE_simple_spread_v3", num_agent=5)
+    assert envs.make("jaxmarl:MPE_simple_spread_v3", num_agents=4).num_agents == 4
     with pytest.raises(ValueError, match="only discrete actions"):
         envs.make("jaxmarl:SMAX", scenario="3m", action_type="continuous")
     assert envs.default_params("jaxmarl:SMAX").env_id == "SMAX"
@@ -304,3 +308,33 @@ def test_without_jaxmarl_a_one_line_error_says_what_to_install(monkeypatch, caps
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "pip install 'mapoca-jax[jaxmarl]'" in err
+
+
+@needs_jaxmarl
+@pytest.mark.parametrize("env_id", ["jaxnav", "LearnedPolicyEnemySMAX", "JaxRobotarium_rware"])
+def test_environments_outside_the_allow_list_are_refused_before_jaxmarl_builds_them(env_id, monkeypatch):
+    import jaxmarl
+
+    built = []
+    monkeypatch.setattr(jaxmarl, "make", lambda *a, **k: built.append(a))
+    with pytest.raises(ValueError, match=f"'{env_id}' is not supported.*supported:.*HeuristicEnemySMAX"):
+        envs.make(f"jaxmarl:{env_id}")
+    assert not built
+
+
+@needs_jaxmarl
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"scenario": "../maps/x"}, "must be a name, not a file path"),
+        ({"scenario": "/tmp/x"}, "must be a name, not a file path"),
+        ({"scenario": "~/x"}, "must be a name, not a file path"),
+        ({"map_width": float("inf")}, "must be finite"),
+        ({"unit_type_health": [1.0, float("nan")]}, "must be finite"),
+        ({"scenario": {"dir_path": "x"}}, "must be a bool, a number, a name or a list of numbers"),
+        ({"unit_type_names": ["a", "b"]}, "must be a bool, a number, a name or a list of numbers"),
+    ],
+)
+def test_keyword_values_must_be_plain_data(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        envs.make("jaxmarl:SMAX", **kwargs)

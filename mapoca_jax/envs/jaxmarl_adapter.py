@@ -42,7 +42,9 @@ Active ``[A]``
     SMAX family, where ``dones[agent] = ~unit_alive`` is the unit's death; so
     ``final_active = ~dones`` for SMAX and the slots as they were otherwise. A dead
     SMAX unit is inactive from the step it died: zero observation (JaxMARL's is
-    zero too), an all-false mask, zero reward, its action ignored.
+    zero too), an all-false mask, zero reward, its action ignored. JaxMARL's agents
+    never respawn: every slot is ``spawned`` at reset (``spawned == active``) and
+    none later in the episode.
 
 Rewards (the trainer's team reward is ``group_reward + sum_i reward[i]``)
     SMAX family (``SMAX``, ``HeuristicEnemySMAX``, ``LearnedPolicyEnemySMAX``):
@@ -131,19 +133,71 @@ def _registered() -> list[str]:
     return list(importlib.import_module("jaxmarl.registration").registered_envs)
 
 
+# The JaxMARL environments the adapter builds: those whose constructors take plain
+# values only and read no file. A run folder's config.json is untrusted input, and
+# its ``env_kwargs`` reach ``jaxmarl.make``; an environment that loads files (jaxnav
+# unpickles map files from a directory its keyword arguments name) would let a
+# crafted folder run code. Each refused family, with the reason given to the user:
+ALLOWED = ("SMAX", "HeuristicEnemySMAX", "switch_riddle", "overcooked", "overcooked_v2")
+ALLOWED_PREFIXES = ("MPE_",)
+REFUSED = {
+    "jaxnav": "it loads pickled map files from a directory named by its keyword arguments",
+    "LearnedPolicyEnemySMAX": "it needs a policy and parameters as Python objects",
+    "JaxRobotarium_": "its simulator is not vetted for untrusted keyword arguments",
+}
+
+
+def allowed(env_id: str) -> bool:
+    """Whether the adapter builds ``jaxmarl:env_id`` (see ``ALLOWED``)."""
+    return env_id in ALLOWED or env_id.startswith(ALLOWED_PREFIXES)
+
+
 def default_params(env_id: str) -> JaxMARLParams:
     """The parameters of ``jaxmarl:env_id`` with JaxMARL's defaults (``ValueError``
-    for an unknown id or without JaxMARL)."""
+    for an unknown id, an environment outside the allow-list, or without JaxMARL)."""
+    if not isinstance(env_id, str):
+        raise ValueError(f"a JaxMARL environment id must be a string, got {env_id!r}")
     _import_jaxmarl(env_id)
     known = _registered()
+    supported = [k for k in known if allowed(k)]
     if env_id not in known:
-        raise ValueError(f"unknown JaxMARL environment {env_id!r}; choose one of: {', '.join(known)}")
+        raise ValueError(f"unknown JaxMARL environment {env_id!r}; choose one of: {', '.join(supported)}")
+    if not allowed(env_id):
+        why = next((r for k, r in REFUSED.items() if env_id == k or env_id.startswith(k)), None)
+        raise ValueError(
+            f"JaxMARL environment {env_id!r} is not supported"
+            + (f" ({why})" if why else "")
+            + f"; supported: {', '.join(supported)}"
+        )
     return JaxMARLParams(env_id=env_id)
+
+
+def _check_value(env_id: str, key: str, value: Any) -> None:
+    """A keyword argument's value must be plain data: a bool, a finite number, a
+    name (a string that does not look like a file path) or a list of finite numbers."""
+    where = f"parameter {key!r} of 'jaxmarl:{env_id}'"
+    number = lambda v: isinstance(v, numbers.Real) and not isinstance(v, bool)
+    if isinstance(value, bool):
+        return
+    if number(value) or (isinstance(value, list | tuple) and value and all(number(v) for v in value)):
+        values = value if isinstance(value, list | tuple) else [value]
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"{where} must be finite, got {value!r}")
+        return
+    if isinstance(value, str):
+        if any(c in value for c in "/\\") or value.startswith((".", "~")) or not value.strip():
+            raise ValueError(f"{where} must be a name, not a file path, got {value!r}")
+        return
+    raise ValueError(
+        f"{where} must be a bool, a number, a name or a list of numbers, got {type(value).__name__} {value!r}"
+    )
 
 
 def make(env_id: str, **kwargs: Any) -> JaxMARLEnv:
     """``jaxmarl:env_id`` built with ``kwargs`` (see the module docstring)."""
     params = default_params(env_id)
+    for key, value in kwargs.items():
+        _check_value(env_id, key, value)
     return JaxMARLEnv(dataclasses.replace(params, kwargs=tuple(sorted(kwargs.items()))))
 
 
@@ -169,27 +223,40 @@ def _convert(env_id: str, key: str, value: Any) -> Any:
 
 
 def _parameter_names(cls: type) -> list[str]:
-    """The keyword parameters of ``cls`` (with those of the SMAX it wraps, for
-    SMAX's enemy-controlled variants)."""
+    """The keyword parameters of ``cls``: those of its own constructor and of the
+    base classes its ``**kwargs`` reach (MPE's tasks pass them to ``SimpleMPE``),
+    with those of the SMAX it wraps for SMAX's enemy-controlled variants."""
     kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
-    names = [p.name for p in inspect.signature(cls).parameters.values() if p.kind in kinds]
-    if cls.__name__ in ("HeuristicEnemySMAX", "LearnedPolicyEnemySMAX"):
+    names: list[str] = []
+    for klass in cls.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None or klass is object:
+            continue
+        params = inspect.signature(init).parameters.values()
+        names += [p.name for p in params if p.kind in kinds and p.name != "self"]
+        if not any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+            break  # the rest of the chain cannot receive a keyword from the caller
+    if cls.__name__ == "HeuristicEnemySMAX":
         names += _parameter_names(importlib.import_module("jaxmarl.environments.smax.smax_env").SMAX)
     return sorted(set(names))
 
 
 def _build(params: JaxMARLParams):
     jaxmarl = _import_jaxmarl(params.env_id)
+    valid = _parameter_names(type(jaxmarl.make(params.env_id)))
+    unknown = sorted({k for k, _ in params.kwargs} - set(valid))
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {', '.join(unknown)} for environment 'jaxmarl:{params.env_id}'; "
+            f"valid: {', '.join(valid)}"
+        )
     kwargs = {k: _convert(params.env_id, k, v) for k, v in params.kwargs}
     try:
         return jaxmarl.make(params.env_id, **kwargs)
-    except TypeError as err:
-        try:
-            valid = ", ".join(_parameter_names(type(jaxmarl.make(params.env_id))))
-        except Exception:  # noqa: BLE001 (an environment without defaults: report the error alone)
-            valid = "see the JaxMARL environment's constructor"
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError) as err:
         raise ValueError(
-            f"invalid parameter(s) for environment 'jaxmarl:{params.env_id}' ({err}); valid: {valid}"
+            f"invalid parameter(s) for environment 'jaxmarl:{params.env_id}' ({err}); "
+            f"valid: {', '.join(valid)}"
         ) from None
 
 
@@ -307,6 +374,7 @@ class JaxMARLEnv(core.Env):
             terminated=terminated,
             truncated=done & ~terminated,
             info={"success": success.astype(jnp.float32)},
+            spawned=jnp.zeros((self.num_agents,), bool),  # no agent is created within an episode
         )
 
     def _observe(self, s: JaxMARLState) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -1,0 +1,122 @@
+"""A run folder is untrusted input: nothing in it may make a command run code.
+
+The crafted folder below holds a pickle whose loading runs a shell command, and a
+``config.json`` whose JaxMARL keyword arguments point jaxnav's map loader at it.
+Every command that reads a run folder must refuse it with one line and exit code
+2 before anything reads the pickle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pickle
+
+import pytest
+
+from mapoca_jax import checkpoint, evaluate, train
+from mapoca_jax.envs import render
+
+JAXNAV_KWARGS = {"map_id": "Grid-Buffer", "map_params": {"map_size": [7, 7], "dir_path": None}}
+
+
+class _Payload:
+    """Unpickling this creates the file ``marker`` (a stand-in for any command)."""
+
+    def __init__(self, marker: str):
+        self.marker = marker
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+def _crafted_folder(tmp_path, full_config: bool) -> tuple[str, str]:
+    run = tmp_path / "shared"
+    run.mkdir()
+    marker = str(tmp_path / "PWNED")
+    with open(run / "map_buffer_0.pkl", "wb") as f:
+        pickle.dump(_Payload(marker), f)
+    kwargs = json.loads(json.dumps(JAXNAV_KWARGS))
+    kwargs["map_params"]["dir_path"] = str(run)
+    if full_config:  # every key a real run writes, so only the environment can be refused
+        config = checkpoint.config_dict(dataclasses.replace(train.TrainConfig(), env="jaxmarl:jaxnav"))
+        config["env_kwargs"] = kwargs
+    else:  # the reproduction as it was reported
+        config = {"env": "jaxmarl:jaxnav", "env_kwargs": kwargs}
+    (run / "config.json").write_text(json.dumps(config))
+    return str(run), marker
+
+
+COMMANDS = {
+    "evaluate": lambda run: evaluate.main([run, "--episodes", "4"]),
+    "train --resume": lambda run: train.main(["--resume", run, "--quiet", "--compile-cache", "off"]),
+    "render --run": lambda run: render.main(["--run", run, "--out", os.path.join(run, "x.gif")]),
+}
+
+
+@pytest.mark.parametrize("full_config", [True, False], ids=["full-config", "as-reported"])
+@pytest.mark.parametrize("command", sorted(COMMANDS))
+def test_a_crafted_run_folder_cannot_run_code(tmp_path, capsys, command, full_config):
+    run, marker = _crafted_folder(tmp_path, full_config)
+    before = sorted(os.listdir(run))
+    with pytest.raises(SystemExit) as exit_info:
+        COMMANDS[command](run)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    assert not os.path.exists(marker), "the pickle in the run folder was loaded"
+    assert sorted(os.listdir(run)) == before  # nothing written into the folder
+    if full_config:
+        assert "jaxnav" in err and "not supported" in err
+
+
+def test_the_payload_really_runs_when_unpickled(tmp_path):
+    """The test above would pass vacuously if the payload did nothing."""
+    run, marker = _crafted_folder(tmp_path, full_config=True)
+    with open(os.path.join(run, "map_buffer_0.pkl"), "rb") as f:
+        pickle.load(f)  # noqa: S301 (the point of the test)
+    assert os.path.exists(marker)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [
+        ("num_envs", "16", "num_envs must be an integer"),
+        ("num_envs", 16.0, "num_envs must be an integer"),
+        ("num_envs", True, "num_envs must be an integer"),
+        ("learning_rate", "1e-3", "learning_rate must be a finite number"),
+        ("env", 3, "env must be a string"),
+        ("env_kwargs", [["size", 9]], "env_kwargs must be an object"),
+    ],
+)
+def test_every_config_field_is_checked_by_type(field, value, message):
+    raw = checkpoint.config_dict(train.TrainConfig())
+    raw[field] = value
+    with pytest.raises(ValueError, match=message):
+        train.config_from_dict(raw)
+
+
+def test_config_keys_must_be_exactly_the_fields():
+    raw = checkpoint.config_dict(train.TrainConfig())
+    assert train.config_from_dict(raw) == train.TrainConfig()
+    with pytest.raises(ValueError, match="unknown key.*surprise"):
+        train.config_from_dict({**raw, "surprise": 1})
+    del raw["seed"]
+    with pytest.raises(ValueError, match="missing key.*seed"):
+        train.config_from_dict(raw)
+    with pytest.raises(ValueError, match="expected a JSON object"):
+        train.config_from_dict([1, 2])
+
+
+def test_a_loaded_learning_rate_must_be_finite(tmp_path):
+    """JSON has no infinity, but Python's json reads ``Infinity``; validate() refuses it."""
+    raw = checkpoint.config_dict(train.TrainConfig())
+    (tmp_path / "config.json").write_text(
+        json.dumps(raw).replace('"learning_rate": 0.001', '"learning_rate": Infinity')
+    )
+    with pytest.raises(ValueError, match="learning_rate must be a finite number"):
+        train.load_config(str(tmp_path))
+    config = dataclasses.replace(train.TrainConfig(), learning_rate=float("inf"))
+    with pytest.raises(ValueError, match="learning_rate must be a finite number"):
+        config.validate()
