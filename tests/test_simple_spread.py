@@ -46,7 +46,7 @@ def test_registered_with_reference_sizes():
     assert "simple_spread" in core.names()
     assert (env.num_agents, env.num_landmarks, env.num_actions, env.obs_dim) == (3, 3, 5, 18)
     assert env.max_steps == 25
-    assert env.info_keys == ("success", "occupied", "collisions")
+    assert env.info_keys == ("success", "occupied", "collisions", "landmark_distance")
     assert core.make("simple_spread", num_agents=5).obs_dim == 4 + 10 + 16
     assert core.make("simple_spread", num_agents=2, num_landmarks=4).obs_dim == 4 + 8 + 4
 
@@ -214,3 +214,20 @@ def test_render():
     col = int((x + extent) / (2 * extent) * 400)
     row = int((extent - y) / (2 * extent) * 400)
     assert tuple(img[row, col]) in {(115, 243, 115), (243, 115, 115)}
+
+
+def test_landmark_distance_converts_the_team_reward_to_the_sum_over_agents():
+    """``sum_i r_i`` (JaxMARL's per-agent rewards summed) equals the team reward minus
+    ``(N - 1)(1 - local_ratio)`` times the step's ``landmark_distance``."""
+    env = core.make("simple_spread")
+    N, ratio = env.num_agents, env.params.local_ratio
+    state, _ = env.reset(jax.random.PRNGKey(3))
+    step = jax.jit(env.step)
+    for t in range(10):
+        actions = jax.random.randint(jax.random.PRNGKey(t), (N,), 0, env.num_actions)
+        state, ts = step(jax.random.PRNGKey(100 + t), state, actions)
+        per_agent = np.asarray(ts.reward) + float(ts.group_reward)  # JaxMARL's r_i
+        team = float(ts.group_reward) + float(np.sum(ts.reward))
+        distance = float(ts.info["landmark_distance"])
+        assert distance > 0
+        np.testing.assert_allclose(per_agent.sum(), team - (N - 1) * (1 - ratio) * distance, rtol=1e-5)

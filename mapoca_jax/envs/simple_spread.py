@@ -63,6 +63,10 @@ Info (scalars, on the state after the step)
     whether the episode ended with all landmarks covered.
     ``occupied``: the fraction of landmarks so covered.
     ``collisions``: the number of colliding agent pairs.
+    ``landmark_distance``: ``-G``, the sum over landmarks of the nearest agent's
+    distance. Summed over an episode it converts the team return to the scale of
+    published MPE figures, the return summed over agents:
+    ``sum_i r_i = team - (N - 1)(1 - local_ratio) landmark_distance``.
 
 Parameters (``envs.make("simple_spread", **overrides)``)
     num_agents (3), num_landmarks (0: as many as agents), local_ratio (0.5),
@@ -148,7 +152,7 @@ def reward_bounds(params: SpreadParams) -> tuple[float, float]:
 
 class SimpleSpread(core.Env):
     name = "simple_spread"
-    info_keys = ("success", "occupied", "collisions")
+    info_keys = ("success", "occupied", "collisions", "landmark_distance")
 
     def __init__(self, params: SpreadParams):
         super().__init__(params)
@@ -204,6 +208,7 @@ class SimpleSpread(core.Env):
             "success": jnp.all(covered).astype(jnp.float32),
             "occupied": jnp.mean(covered.astype(jnp.float32)),
             "collisions": jnp.sum(collide).astype(jnp.float32) / 2.0,
+            "landmark_distance": jnp.sum(nearest),
         }
         return core.Transition(
             state=s,
