@@ -12,9 +12,12 @@ from mapoca_jax.envs.baton_pass import BatonPassState
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
 
-ENV = envs.make("baton_pass")  # random layouts, 6 slots, 7 x 7, 200 steps, 20 foods
-SMALL = envs.make("baton_pass", max_agents=3, size=5, max_steps=40, max_food=4)
-FOOD, BUTTON, EXIT = [1, 5], [5, 5], [0, 0]
+ENV = envs.make("baton_pass")  # random layouts, 6 slots, 11 x 11, court 2..8, 400 steps, 20 foods
+VIEW = envs.make("baton_pass", view_radius=3)  # the same with a local view
+SMALL = envs.make("baton_pass", max_agents=3, size=7, margin=1, view_radius=3, max_steps=60, max_food=4)
+FOOD, BUTTON = [2, 5], [8, 5]  # the fixed layout of the default size
+LO, HI = 2, 8  # the default court: cells 2..8 on both axes
+PENALTY = 2.5 / 400  # per live agent and step
 
 _JIT: dict = {}
 
@@ -33,9 +36,9 @@ def jitted(env, name):
 
 
 def make_state(env, pos, can_eat=None, can_press=None, active=None, food_present=True, foods_eaten=0, time=0):
-    """A state with the fixed layout (food (1, 5), button (5, 5), exit (0, 0)) and
-    agents at ``pos`` (a list, one per slot from 0); flags default to True for every
-    given agent."""
+    """A state with the default fixed layout (food (2, 5), button (8, 5)) and agents
+    at ``pos`` (a list, one per slot from 0); flags default to True for every given
+    agent."""
     A = env.num_agents
     n = len(pos)
     pad = lambda xs, fill: jnp.asarray(list(xs) + [fill] * (A - n))
@@ -46,7 +49,6 @@ def make_state(env, pos, can_eat=None, can_press=None, active=None, food_present
         can_press=pad(can_press if can_press is not None else [True] * n, False),
         food_pos=jnp.asarray(FOOD, jnp.int32),
         button_pos=jnp.asarray(BUTTON, jnp.int32),
-        exit_pos=jnp.asarray(EXIT, jnp.int32),
         food_present=jnp.asarray(food_present),
         foods_eaten=jnp.asarray(foods_eaten, jnp.int32),
         time=jnp.asarray(time, jnp.int32),
@@ -96,16 +98,35 @@ def episode_lengths(done):
     return np.asarray(lengths)
 
 
+def in_court(env, cells):
+    """``cells [..., 2]`` -> ``[...]``: at least ``margin`` cells in from every wall."""
+    p = env.params
+    return np.all((cells >= p.margin) & (cells < p.size - p.margin), -1)
+
+
 # -- API, parameters ------------------------------------------------------------------
 def test_registered_and_sizes():
     assert "baton_pass" in envs.names()
-    assert ENV.num_agents == 6 and ENV.num_actions == 5 and ENV.obs_dim == 16 + 3 * 5
-    assert SMALL.obs_dim == 16 + 3 * 2
+    assert ENV.num_agents == 6 and ENV.num_actions == 5 and ENV.obs_dim == 13 + 3 * 5 == 28
+    assert SMALL.obs_dim == 13 + 3 * 2
+    p = ENV.params
+    assert (p.size, p.margin, p.view_radius, p.spawn_distance, p.max_steps) == (11, 2, 10, 2, 400)
+    assert p.random_layout and p.max_food == 20 and p.live_penalty == 2.5
 
 
 @pytest.mark.parametrize(
     "overrides",
-    [{"max_agents": 1}, {"size": 4}, {"spawn_distance": 0}, {"spawn_distance": 4}, {"max_food": 0}],
+    [
+        {"max_agents": 1},
+        {"size": 4},
+        {"margin": -1},
+        {"margin": 5},  # leaves a court under 3 cells wide
+        {"spawn_distance": 0},
+        {"spawn_distance": 4},  # more than half the 7-cell court
+        {"size": 9, "spawn_distance": 3},
+        {"max_food": 0},
+        {"view_radius": 0},
+    ],
 )
 def test_invalid_params(overrides):
     with pytest.raises(ValueError):
@@ -113,18 +134,20 @@ def test_invalid_params(overrides):
 
 
 def test_spawn_ring_always_has_room():
-    """With spawn_distance <= size // 2, every button cell keeps >= 3 ring cells in the
-    grid, so one is free of the food and the exit."""
-    for size in range(5, 10):
-        for d in range(1, size // 2 + 1):
+    """With spawn_distance <= court // 2, every button cell of the court keeps >= 3
+    ring cells in the court, so one is free of the food."""
+    for court in range(3, 10):
+        for d in range(1, court // 2 + 1):
             r = np.arange(-d, d + 1)
             dx, dy = np.meshgrid(r, r, indexing="ij")
             ring = np.stack([dx, dy], -1)[np.maximum(np.abs(dx), np.abs(dy)) == d]
-            cells = np.stack(np.meshgrid(np.arange(size), np.arange(size), indexing="ij"), -1).reshape(-1, 2)
+            axis = np.arange(court)
+            cells = np.stack(np.meshgrid(axis, axis, indexing="ij"), -1).reshape(-1, 2)
             cand = cells[:, None, :] + ring[None]
-            inside = np.all((cand >= 0) & (cand < size), -1).sum(-1)
-            assert inside.min() >= 3, (size, d)
-    envs.make("baton_pass", size=8, spawn_distance=4)
+            inside = np.all((cand >= 0) & (cand < court), -1).sum(-1)
+            assert inside.min() >= 3, (court, d)
+    envs.make("baton_pass", size=12, margin=2, spawn_distance=4)
+    envs.make("baton_pass", size=5, margin=1, spawn_distance=1)
 
 
 def test_reset_layout():
@@ -133,37 +156,44 @@ def test_reset_layout():
     assert np.all(np.asarray(s.active) == (np.arange(6) == 0))
     assert np.all(np.asarray(s.can_eat)[:, 0]) and np.all(np.asarray(s.can_press)[:, 0])
     assert np.all(np.asarray(s.food_present)) and np.all(np.asarray(s.time) == 0)
-    cells = np.stack([s.food_pos, s.button_pos, s.exit_pos, s.agent_pos[:, 0]], 1)  # [B, 4, 2]
-    flat = cells[..., 0] * 7 + cells[..., 1]
-    assert np.all(np.sort(flat, 1)[:, 1:] != np.sort(flat, 1)[:, :-1]), "four distinct cells"
-    assert np.all((cells >= 0) & (cells < 7))
-    assert len(np.unique(flat[:, 1])) == 49, "the button can be anywhere"
-    # Each of the four cells uniform over the 49 (48 dof: 0.999 quantile 84.0).
-    for role in range(4):
+    cells = np.stack([s.food_pos, s.button_pos, s.agent_pos[:, 0]], 1)  # [B, 3, 2]
+    assert np.all(in_court(ENV, cells)), "never on an edge cell, at least 3 moves from the walls"
+    flat = (cells[..., 0] - LO) * 7 + (cells[..., 1] - LO)  # court cell index 0..48
+    assert np.all(np.sort(flat, 1)[:, 1:] != np.sort(flat, 1)[:, :-1]), "three distinct cells"
+    assert len(np.unique(flat[:, 1])) == 49, "the button can be anywhere in the court"
+    # Each of the three cells uniform over the 49 (48 dof: 0.999 quantile 84.0).
+    for role in range(3):
         counts = np.bincount(flat[:, role], minlength=49)
         assert np.sum((counts - 4096 / 49) ** 2 / (4096 / 49)) < 84.0, (role, counts)
+    # the first observation: the whole default grid is in view
+    obs = np.asarray(ts.obs[:, 0])
+    assert np.all(obs[:, 8] == 1) and np.all(obs[:, 11] == 1), "food and button visible"
 
 
 def test_spawn_cell_is_uniform_over_the_free_ring_cells():
-    """A new agent lands on a ring cell around the button, inside the grid, never on
-    the food or the exit, each such cell equally often."""
+    """A new agent lands on a ring cell around the button, inside the court, never
+    on the food, each such cell equally often."""
     base = jitted(ENV, "reset")(jax.random.PRNGKey(0))[0]
-    # Button next to the left wall, the food and the exit on its ring of radius 2.
-    s = base.replace(button_pos=jnp.array([1, 3]), food_pos=jnp.array([3, 3]), exit_pos=jnp.array([0, 5]))
+    # Button on the court's left edge, the food on its ring of radius 2.
+    s = base.replace(button_pos=jnp.array([LO, 5]), food_pos=jnp.array([LO + 2, 5]))
     keys = jax.random.split(jax.random.key(4, impl="unsafe_rbg"), 6000)
     cells = np.asarray(jax.jit(jax.vmap(lambda k: ENV._spawn_cell(k, s)))(keys))
     d = ENV.params.spawn_distance
     allowed = {
-        (1 + dx, 3 + dy)
+        (LO + dx, 5 + dy)
         for dx in range(-d, d + 1)
         for dy in range(-d, d + 1)
-        if max(abs(dx), abs(dy)) == d and 0 <= 1 + dx < 7 and 0 <= 3 + dy < 7
-    } - {(3, 3), (0, 5)}
+        if max(abs(dx), abs(dy)) == d and LO <= LO + dx <= HI and LO <= 5 + dy <= HI
+    } - {(LO + 2, 5)}
     seen = [tuple(c) for c in cells]
-    assert len(allowed) == 9 and set(seen) == allowed
+    assert len(allowed) == 8 and set(seen) == allowed
     counts = np.array([seen.count(c) for c in sorted(allowed)])
     expected = len(seen) / len(allowed)
-    assert np.sum((counts - expected) ** 2 / expected) < 26.1, counts  # 8 dof: 0.999 quantile
+    assert np.sum((counts - expected) ** 2 / expected) < 24.3, counts  # 7 dof: 0.999 quantile
+    # In the court's corner the ring keeps 2 d + 1 = 5 court cells; with the food on one, 4.
+    s = base.replace(button_pos=jnp.array([HI, HI]), food_pos=jnp.array([HI - 2, HI]))
+    cells = np.asarray(jax.jit(jax.vmap(lambda k: ENV._spawn_cell(k, s)))(keys))
+    assert {tuple(c) for c in cells} == {(HI - 2, HI - 2), (HI - 2, HI - 1), (HI - 1, HI - 2), (HI, HI - 2)}
 
 
 def test_jit_and_vmap_reset_step():
@@ -187,40 +217,51 @@ def test_jit_and_vmap_reset_step():
 
 
 def test_render():
-    img = ENV.render(make_state(ENV, [[3, 3], [2, 2]], can_eat=[True, False]), cell=8)
-    assert img.shape == (56, 56, 3) and img.dtype == np.uint8
+    img = ENV.render(make_state(ENV, [[0, 0], [2, 2]], can_eat=[True, False]), cell=8)
+    assert img.shape == (13 * 8, 13 * 8, 3) and img.dtype == np.uint8
+    wall, floor = img[4, 4], img[8 + 4, 8 + 4 + 8]
+    assert np.all(wall == 20), "the walls all round are drawn as exits"
+    assert np.all(img[4, 4::8] == 20) and np.all(img[4::8, 4] == 20)
+    assert np.all(floor == 235)
+    assert tuple(img[11 * 8 + 4, 8 + 4]) == (20, 60, 200), "the agent at (0, 0), bottom left inside the walls"
 
 
 # -- observation layout ---------------------------------------------------------------
 def test_observation_layout():
-    s = make_state(ENV, [[3, 3], [4, 2], [0, 6]], can_eat=[True, False, False], can_press=[True, True, False])
-    obs, active, mask = jitted(ENV, "observe")(s)
+    pos = [[5, 5], [6, 4], [3, 8]]
+    s = make_state(VIEW, pos, can_eat=[True, False, False], can_press=[True, True, False])
+    obs, active, mask = jitted(VIEW, "observe")(s)
     o = np.asarray(obs[0])
-    np.testing.assert_allclose(o[:4], [0.5, 0.5, 0.5, 0.5])  # walls
+    assert o.shape == (28,)
+    np.testing.assert_allclose(o[:4], [0.5, 0.5, 0.5, 0.5])  # walls (the exits)
     np.testing.assert_allclose(o[4:6], [1, 1])  # can eat, can press
-    np.testing.assert_allclose(o[6:9], [-2 / 3, 2 / 3, 1])  # food at (1, 5)
-    np.testing.assert_allclose(o[9:13], [2 / 3, 2 / 3, 1, 0])  # button at (5, 5), on
-    np.testing.assert_allclose(o[13:16], [-1, -1, 1])  # exit at (0, 0)
-    np.testing.assert_allclose(o[16:19], [1 / 3, -1 / 3, 1])  # slot 1
-    np.testing.assert_allclose(o[19:22], [-1, 1, 1])  # slot 2 at Chebyshev distance 3
-    assert np.all(o[22:] == 0), "free slots are invisible"
+    np.testing.assert_allclose(o[6:9], [-1, 0, 1])  # food at (2, 5), distance 3
+    np.testing.assert_allclose(o[9:13], [1, 0, 1, 0])  # button at (8, 5), on
+    np.testing.assert_allclose(o[13:16], [1 / 3, -1 / 3, 1])  # slot 1
+    np.testing.assert_allclose(o[16:19], [-2 / 3, 1, 1])  # slot 2 at Chebyshev distance 3
+    assert np.all(o[19:] == 0), "free slots are invisible"
     np.testing.assert_allclose(np.asarray(obs[1, 4:6]), [0, 1])
-    o2 = np.asarray(obs[2])  # at (0, 6): food at distance 1, button at 5 (invisible), exit at 6
-    np.testing.assert_allclose(o2[6:16], [1 / 3, -1 / 3, 1] + [0] * 7)
-    np.testing.assert_allclose(o2[25:28], [1, -1, 1])  # slot 2 sees slots 3, 4, 5, 0, 1: slot 0 4th
-    assert np.all(o2[16:25] == 0) and np.all(o2[28:] == 0)
+    o2 = np.asarray(obs[2])  # at (3, 8): food at distance 3, button at 5 (invisible)
+    np.testing.assert_allclose(o2[:4], [0.3, 0.7, 0.8, 0.2], rtol=1e-6)
+    np.testing.assert_allclose(o2[6:13], [-1 / 3, -1, 1] + [0] * 4)
+    np.testing.assert_allclose(o2[22:25], [2 / 3, -1, 1])  # slot 2 sees slots 3, 4, 5, 0, 1: slot 0 4th
+    assert np.all(o2[13:22] == 0) and np.all(o2[25:] == 0), "free slots and slot 1 at distance 4"
     assert np.all(np.asarray(obs[3:]) == 0) and not np.any(np.asarray(mask[3:]))
     assert np.all(np.asarray(mask[:3]))
     # the button reads "off" once the food is gone, and the food vanishes
-    obs_off, _, _ = jitted(ENV, "observe")(s.replace(food_present=jnp.asarray(False)))
-    np.testing.assert_allclose(np.asarray(obs_off[0, 6:13]), [0, 0, 0, 2 / 3, 2 / 3, 1, 1])
+    obs_off, _, _ = jitted(VIEW, "observe")(s.replace(food_present=jnp.asarray(False)))
+    np.testing.assert_allclose(np.asarray(obs_off[0, 6:13]), [0, 0, 0, 1, 0, 1, 1])
+    # the default view (radius 10) sees everything on the grid
+    obs, _, _ = jitted(ENV, "observe")(s)
+    np.testing.assert_allclose(np.asarray(obs[2, 6:13]), [-0.1, -0.3, 1, 0.5, -0.3, 1, 0], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(obs[2, 25:28]), [0.3, -0.4, 1], atol=1e-6)
 
 
 # -- the rules --------------------------------------------------------------------------
 def test_eating_gives_one_and_turns_the_button_off():
-    s = make_state(ENV, [[1, 4], [3, 3]], can_eat=[True, False], can_press=[True, False])
+    s = make_state(ENV, [[2, 4], [5, 5]], can_eat=[True, False], can_press=[True, False])
     s2, ts = step(ENV, s, [UP, NOOP])
-    assert float(ts.group_reward) == pytest.approx(1.0 - 2.5 * 2 / 200)
+    assert float(ts.group_reward) == pytest.approx(1.0 - 2 * PENALTY)
     assert not bool(s2.food_present), "the food disappears, the button turns off"
     assert list(np.asarray(s2.can_eat[:2])) == [False, False] and bool(s2.can_press[0])
     assert int(s2.foods_eaten) == 1 and float(ts.info["food_eaten"]) == 1
@@ -229,90 +270,110 @@ def test_eating_gives_one_and_turns_the_button_off():
 
 
 def test_only_one_eater_and_only_agents_that_can_eat():
-    # two agents step onto the food: the lowest slot that can eat eats
-    s = make_state(ENV, [[1, 4], [2, 5], [0, 5]], can_eat=[False, True, True])
+    # three agents step onto the food: the lowest slot that can eat eats
+    s = make_state(ENV, [[2, 4], [3, 5], [1, 5]], can_eat=[False, True, True])
     s2, ts = step(ENV, s, [UP, LEFT, RIGHT])
     assert list(np.asarray(s2.can_eat[:3])) == [False, False, True]
     assert float(ts.info["food_eaten"]) == 1
     # an agent that already ate does not eat again
-    s = make_state(ENV, [[1, 4]], can_eat=[False], can_press=[True])
+    s = make_state(ENV, [[2, 4]], can_eat=[False], can_press=[True])
     s2, ts = step(ENV, s, [UP])
     assert bool(s2.food_present) and float(ts.group_reward) < 0 and int(s2.foods_eaten) == 0
 
 
 @settings(max_examples=20, deadline=None)
 @given(
-    seed=st.integers(0, 2**31 - 1), cells=st.lists(st.integers(0, 48), min_size=4, max_size=4, unique=True)
+    seed=st.integers(0, 2**31 - 1), cells=st.lists(st.integers(0, 48), min_size=3, max_size=3, unique=True)
 )
 def test_pressing_spawns_an_agent_and_respawns_the_food(seed, cells):
-    # any layout; the presser stands on the (off) button, slot 1 holds a spent agent
-    button, food, exit_, other = ([c % 7, c // 7] for c in cells)
+    # any court layout; the presser stands on the (off) button, slot 1 holds a spent agent
+    button, food, other = ([LO + c % 7, LO + c // 7] for c in cells)
     s = make_state(ENV, [button, other], can_eat=[False, False], can_press=[True, False], food_present=False)
-    s = s.replace(
-        button_pos=jnp.asarray(button, jnp.int32),
-        food_pos=jnp.asarray(food, jnp.int32),
-        exit_pos=jnp.asarray(exit_, jnp.int32),
-    )
+    s = s.replace(button_pos=jnp.asarray(button, jnp.int32), food_pos=jnp.asarray(food, jnp.int32))
     s2, ts = step(ENV, s, [NOOP, NOOP], seed=seed)
     assert float(ts.info["spawned"]) == 1 and not bool(ts.done)
     assert list(np.asarray(s2.active)) == [True, True, True, False, False, False], "lowest free slot"
+    assert list(np.asarray(ts.spawned)) == [False, False, True, False, False, False]
     assert list(np.asarray(s2.can_eat[:3])) == [False, False, True]
     assert list(np.asarray(s2.can_press[:3])) == [False, False, True]
     assert bool(s2.food_present), "the food respawns and the button turns on"
     new = np.asarray(s2.agent_pos[2])
-    assert np.all((new >= 0) & (new < 7))
+    assert in_court(ENV, new), "never on an edge cell"
     assert np.max(np.abs(new - np.asarray(button))) == ENV.params.spawn_distance
-    assert not np.array_equal(new, np.asarray(food)) and not np.array_equal(new, np.asarray(exit_))
-    assert float(ts.group_reward) == pytest.approx(-2.5 * 3 / 200), "penalty counts the newcomer"
+    assert not np.array_equal(new, np.asarray(food))
+    assert float(ts.group_reward) == pytest.approx(-3 * PENALTY), "penalty counts the newcomer"
     obs = np.asarray(ts.obs)
     assert np.all(obs[2, 4:6] == 1) and np.all(obs[3:] == 0)
 
 
 def test_each_agent_presses_at_most_once():
     # slot 1 can still eat, which keeps the episode going
-    s = make_state(ENV, [[5, 4], [3, 3]], can_eat=[False, True], can_press=[False, False], food_present=False)
+    s = make_state(ENV, [[8, 4], [5, 5]], can_eat=[False, True], can_press=[False, False], food_present=False)
     s2, ts = step(ENV, s, [UP])
     assert float(ts.info["spawned"]) == 0 and not bool(s2.food_present) and int(jnp.sum(s2.active)) == 2
+    assert not np.any(np.asarray(ts.spawned))
 
 
 def test_pressing_with_every_slot_taken_spawns_nothing():
     A = ENV.num_agents
-    pos = [[5, 4]] + [[3, 3]] * (A - 1)
+    pos = [[8, 4]] + [[5, 5]] * (A - 1)
     s = make_state(ENV, pos, can_eat=[False] * A, can_press=[True] + [False] * (A - 1), food_present=False)
     s2, ts = step(ENV, s, [UP])
     assert float(ts.info["spawned"]) == 0 and not bool(s2.food_present)
     assert bool(s2.can_press[0]), "the presser keeps its press"
-    # a slot freed by an exit in the same step is refilled at once
-    pos = [[5, 4]] + [[3, 3]] * (A - 2) + [[1, 0]]
+    # a slot freed by walking into a wall in the same step is refilled at once
+    pos = [[8, 4]] + [[5, 5]] * (A - 2) + [[0, 3]]
     s = make_state(ENV, pos, can_eat=[False] * A, can_press=[True] + [False] * (A - 1), food_present=False)
     s2, ts = step(ENV, s, [UP] + [NOOP] * (A - 2) + [LEFT])
     assert float(ts.info["exited"]) == 1 and float(ts.info["spawned"]) == 1
     assert bool(s2.active[A - 1]) and bool(s2.can_eat[A - 1]) and bool(s2.food_present)
+    assert in_court(ENV, np.asarray(s2.agent_pos[A - 1])), "the newcomer stands near the button"
+    assert list(np.asarray(ts.spawned)) == [False] * (A - 1) + [True]
     assert not bool(s2.can_press[0])
 
 
-def test_entering_the_exit_leaves_the_slot():
-    s = make_state(
-        ENV, [[1, 1], [0, 1], [3, 3]], can_eat=[False, False, True], can_press=[False, False, True]
-    )
-    s2, ts = step(ENV, s, [LEFT, DOWN, NOOP])
-    assert list(np.asarray(ts.active[:3])) == [True, False, True]
-    assert float(ts.info["exited"]) == 1 and float(ts.info["num_live"]) == 2
+@pytest.mark.parametrize(
+    "cell, action",
+    [
+        ([0, 5], LEFT),
+        ([10, 5], RIGHT),
+        ([5, 0], DOWN),
+        ([5, 10], UP),
+        ([0, 0], LEFT),
+        ([0, 0], DOWN),
+        ([10, 10], UP),
+        ([10, 10], RIGHT),
+    ],
+)
+def test_every_wall_is_an_exit(cell, action):
+    """A move off the grid on any side leaves; the edge cells themselves do not."""
+    s = make_state(ENV, [[5, 5], cell], can_eat=[True, False], can_press=[True, True])
+    s2, ts = step(ENV, s, [NOOP, action])
+    assert list(np.asarray(ts.active[:2])) == [True, False]
+    assert float(ts.info["exited"]) == 1 and float(ts.info["num_live"]) == 1
     assert np.all(np.asarray(ts.obs[1]) == 0) and not np.any(np.asarray(ts.action_mask[1]))
-    assert not bool(s2.can_eat[1]) and not bool(s2.can_press[1])
-    assert float(ts.group_reward) == pytest.approx(-2.5 * 2 / 200)
+    assert not bool(s2.can_eat[1]) and not bool(s2.can_press[1]), "it leaves with its press unused"
+    assert float(ts.group_reward) == pytest.approx(-PENALTY)
     assert not bool(ts.done)
+    # along the wall, or onto the edge from inside, it stays
+    along = {LEFT: UP, RIGHT: DOWN, UP: LEFT, DOWN: RIGHT}[action]
+    _, ts = step(ENV, s, [NOOP, along])
+    assert bool(ts.active[1]) and float(ts.info["exited"]) == 0
+    inward = np.asarray(cell) - np.asarray({LEFT: [-1, 0], RIGHT: [1, 0], UP: [0, 1], DOWN: [0, -1]}[action])
+    s = make_state(ENV, [[5, 5], inward.tolist()], can_eat=[True, False], can_press=[True, True])
+    s2, ts = step(ENV, s, [NOOP, action])
+    assert bool(ts.active[1]) and np.asarray(s2.agent_pos[1]).tolist() == cell
 
 
 def test_terminates_when_no_live_agent_can_eat_or_press():
     # the last agent that could still act walks out while a spent one stays
-    s = make_state(ENV, [[3, 3], [0, 1]], can_eat=[False, True], can_press=[False, True])
-    _, ts = step(ENV, s, [NOOP, DOWN])
+    s = make_state(ENV, [[5, 5], [0, 1]], can_eat=[False, True], can_press=[False, True])
+    _, ts = step(ENV, s, [NOOP, LEFT])
     assert bool(ts.terminated) and not bool(ts.truncated)
     assert list(np.asarray(ts.final_active[:2])) == [True, False]
-    # the last agent walks out
-    s = make_state(ENV, [[1, 0]])
-    _, ts = step(ENV, s, [LEFT])
+    # the last agent walks out through the top wall
+    s = make_state(ENV, [[4, 10]])
+    _, ts = step(ENV, s, [UP])
     assert bool(ts.terminated) and not np.any(np.asarray(ts.final_active))
     assert np.all(np.asarray(ts.final_obs) == 0)
     assert float(ts.group_reward) == 0.0, "no one left, no penalty"
@@ -322,14 +383,14 @@ def test_terminates_when_no_live_agent_can_eat_or_press():
 
 def test_food_cap_truncates_and_auto_reset_keeps_final_obs():
     cap = ENV.params.max_food
-    s = make_state(ENV, [[1, 4], [3, 3]], can_eat=[True, False], can_press=[True, False], foods_eaten=cap - 1)
+    s = make_state(ENV, [[2, 4], [5, 5]], can_eat=[True, False], can_press=[True, False], foods_eaten=cap - 1)
     key = jax.random.PRNGKey(7)
     s2, ts = step(ENV, s, [UP, NOOP], seed=7)
     assert bool(ts.truncated) and not bool(ts.terminated)
     assert float(ts.info["success"]) == 1 and float(ts.info["food_eaten"]) == 1
     # final_obs: the ended episode after the eating, built by hand
     ended = make_state(
-        ENV, [[1, 5], [3, 3]], can_eat=[False, False], can_press=[True, False], food_present=False
+        ENV, [[2, 5], [5, 5]], can_eat=[False, False], can_press=[True, False], food_present=False
     )
     final_obs, final_active, _ = jitted(ENV, "observe")(ended)
     np.testing.assert_array_equal(np.asarray(ts.final_obs), np.asarray(final_obs))
@@ -345,17 +406,73 @@ def test_food_cap_truncates_and_auto_reset_keeps_final_obs():
 
 def test_time_limit_truncates():
     T = ENV.max_steps
-    s = make_state(ENV, [[3, 3]], time=T - 3)
+    s = make_state(ENV, [[5, 5]], time=T - 3)
     for t in range(3):
         s, ts = step(ENV, s, [NOOP])
         assert bool(ts.truncated) == (t == 2) and not bool(ts.terminated)
     assert int(s.time) == 0
 
 
+@pytest.mark.parametrize("env", [ENV, SMALL], ids=["default", "small"])
+def test_an_agent_alive_all_episode_costs_live_penalty(env):
+    """Two agents that stay the whole episode (one keeps its eat and press, so it
+    does not terminate) cost the group 2 x live_penalty over max_steps steps."""
+    p = env.params
+    s = make_state(env, [[p.size // 2, p.size // 2]] * 2, can_eat=[True, False], can_press=[True, False])
+    s = s.replace(button_pos=jnp.array([p.margin, p.margin]))  # on the grid of either size
+    keys = jax.random.split(jax.random.key(0), p.max_steps)
+
+    def body(s, k):
+        s, ts = env.step(k, s, jnp.zeros((env.num_agents,), jnp.int32))
+        return s, (ts.group_reward, ts.truncated)
+
+    _, (rewards, truncated) = jax.jit(lambda s: jax.lax.scan(body, s, keys))(s)
+    rewards, truncated = np.asarray(rewards, np.float64), np.asarray(truncated)
+    assert np.flatnonzero(truncated).tolist() == [p.max_steps - 1]
+    assert rewards.sum() == pytest.approx(-2 * p.live_penalty, rel=1e-5)
+    np.testing.assert_allclose(rewards, -2 * p.live_penalty / p.max_steps, rtol=1e-6)
+
+
 def test_fixed_layout():
+    """The original's court: food and button on the middle row, a quarter of the way
+    in from opposite walls; the first agent in the centre."""
     s = envs.make("baton_pass", random_layout=False)._reset(jax.random.PRNGKey(5))
     assert np.asarray(s.food_pos).tolist() == FOOD and np.asarray(s.button_pos).tolist() == BUTTON
-    assert np.asarray(s.exit_pos).tolist() == EXIT and np.asarray(s.agent_pos[0]).tolist() == [3, 3]
+    assert np.asarray(s.agent_pos[0]).tolist() == [5, 5]
+    small = envs.make("baton_pass", size=7, margin=2, spawn_distance=1, random_layout=False)
+    s = small._reset(jax.random.PRNGKey(5))
+    assert np.asarray(s.food_pos).tolist() == [2, 3] and np.asarray(s.button_pos).tolist() == [4, 3]
+
+
+# -- the scripted policy ----------------------------------------------------------------
+def test_scripted_policy_moves():
+    s = make_state(
+        ENV,
+        [[2, 2], [0, 5], [8, 0], [8, 5], [1, 7]],
+        can_eat=[True, False, False, False, False],
+        can_press=[True, True, False, False, False],
+    )
+    actions = np.asarray(jitted(ENV, "greedy_actions")(s))
+    assert actions[0] == UP, "to the food at (2, 5)"
+    assert actions[1] == RIGHT, "to the button, never off the grid"
+    assert actions[2] == DOWN and actions[3] == RIGHT and actions[4] == LEFT, "spent: to the nearest wall"
+    # one that can still press waits on the button while it is on
+    s = make_state(ENV, [[8, 5]], can_eat=[False], can_press=[True])
+    assert int(jitted(ENV, "greedy_actions")(s)[0]) == NOOP
+
+
+def test_scripted_reference_figures():
+    """The docstring's figures (2048 episodes) checked on 256 (tolerances of about 5
+    standard errors): the scripted policy 18.44 with the cap in 99.8%; with 10% random
+    actions an early end in 0.1%; uniformly random actions -0.05."""
+    r = ENV.scripted_episodes(jax.random.PRNGKey(0), 256)
+    assert r["return"].mean() == pytest.approx(18.44, abs=0.15), r["return"].mean()
+    assert r["capped"].mean() >= 0.97 and not r["early"].any()
+    assert np.all(r["return"] < r["foods"]) and np.all(r["return"] > r["foods"] - 2.5 * ENV.num_agents)
+    r = ENV.scripted_episodes(jax.random.PRNGKey(1), 256, random_share=0.1)
+    assert r["early"].mean() <= 0.02 and r["capped"].mean() >= 0.93, (r["early"].mean(), r["capped"].mean())
+    r = ENV.scripted_episodes(jax.random.PRNGKey(2), 256, random_share=1.0)
+    assert abs(r["return"].mean() + 0.05) < 0.15 and r["early"].mean() > 0.98, r["return"].mean()
 
 
 # -- play ------------------------------------------------------------------------------
@@ -392,11 +509,18 @@ def test_play_invariants(env, seed, greedy):
     assert np.all(done[1:][last_step])
     by_time = ts.truncated[1:] & (ts.info["success"][1:] == 0)
     assert np.all(last_step[by_time])
+    # live agents stand on the grid; the food, the button and every newcomer in the court
+    assert np.all((states.agent_pos >= 0) & (states.agent_pos < p.size))
+    assert np.all(in_court(env, states.food_pos)) and np.all(in_court(env, states.button_pos))
+    keep = ~done[1:]
+    spawned = ts.final_spawned[1:] & keep[..., None]  # the slots each step filled
+    assert np.all(in_court(env, states.agent_pos[1:][spawned]))
+    assert np.all(spawned[~states.active[:-1] & states.active[1:] & keep[..., None]])
+    np.testing.assert_array_equal(ts.final_spawned.sum(-1), ts.info["spawned"])
     # flags live only in live slots; eat / press flips match the events
     assert not np.any(states.can_eat & ~states.active) and not np.any(states.can_press & ~states.active)
     prev_eat, prev_press = states.can_eat[:-1], states.can_press[:-1]
     eat, press, act = states.can_eat[1:], states.can_press[1:], states.active[1:]
-    keep = ~done[1:]
     info = {k: v[1:] for k, v in ts.info.items()}
     lost_eat = (prev_eat & ~eat & act).sum(-1)
     lost_press = (prev_press & ~press & act).sum(-1)
@@ -408,6 +532,7 @@ def test_play_invariants(env, seed, greedy):
     np.testing.assert_array_equal(ts.info["num_live"], ts.final_active.sum(-1))
     if greedy:
         assert ts.info["food_eaten"].sum() > 0.5 * B * T / (3 * env.params.size)
+        assert not np.any(ts.terminated), "the scripted policy never walks out with work left"
 
 
 @settings(max_examples=10, deadline=None)
@@ -421,14 +546,3 @@ def test_live_agents_rise_and_fall_within_one_episode(seed):
         first = live[: (end[0] + 1 if len(end) else None), b]
         steps = np.diff(np.concatenate([[1], first]))
         assert np.any(steps > 0) and np.any(steps < 0), f"env {b}: live counts {first}"
-
-
-def test_scripted_policy_far_above_random():
-    def mean_first_episode_return(greedy):
-        _, _, ts, _ = rollout(ENV, 11, greedy=greedy)
-        done = ts.terminated | ts.truncated
-        before = np.cumsum(done, 0) - done == 0  # up to and including the first end
-        return float((ts.group_reward * before).sum(0).mean())
-
-    random_return, greedy_return = mean_first_episode_return(False), mean_first_episode_return(True)
-    assert random_return < 1.0 and greedy_return > 10.0, (random_return, greedy_return)
