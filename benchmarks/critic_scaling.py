@@ -41,6 +41,7 @@ def program(A: int, batch: int, hidden: int):
     batch_traj = common.Trajectory(
         obs=ts.obs,
         active=active,
+        spawned=jnp.zeros_like(active),
         action_mask=ts.action_mask,
         action=jax.random.randint(k3, active.shape, 0, env.num_actions),
         log_prob=jnp.zeros(active.shape),
@@ -49,6 +50,7 @@ def program(A: int, batch: int, hidden: int):
         terminated=ts.terminated,
         truncated=ts.truncated,
         next_active=active,
+        next_spawned=jnp.zeros_like(active),
         critic={},
     )
     tgt = {"group_return": jax.random.normal(k4, (batch,))}

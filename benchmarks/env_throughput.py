@@ -65,9 +65,11 @@ def _no_reset_step(env: envs.Env):
         tr = env._transition(key, state, jnp.asarray(actions, jnp.int32))
         truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= env.max_steps)) & ~tr.terminated
         obs, active, mask = env._observe_masked(tr.state)
+        spawned = jnp.zeros_like(active) if tr.spawned is None else tr.spawned & active
         ts = envs.TimeStep(
             obs=obs,
             active=active,
+            spawned=spawned,
             action_mask=mask,
             reward=jnp.asarray(tr.reward, jnp.float32),
             group_reward=jnp.asarray(tr.group_reward, jnp.float32),
@@ -75,6 +77,7 @@ def _no_reset_step(env: envs.Env):
             truncated=truncated,
             final_obs=obs,
             final_active=active,
+            final_spawned=spawned,
             info={k: jnp.asarray(tr.info[k], jnp.float32) for k in env.info_keys},
         )
         return tr.state, ts

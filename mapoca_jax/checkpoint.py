@@ -23,7 +23,8 @@ from typing import Any
 
 import jax
 
-FORMAT = 1
+# 2: the RunnerState holds ``spawned`` (the new agents of the current observations).
+FORMAT = 2
 # Config fields a resumed run may change: they steer the host loop and the device
 # layout, not the math.
 MAY_CHANGE = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints", "devices")

@@ -29,6 +29,7 @@ BATCHED_FIELDS = (
     "env_state",
     "obs",
     "active",
+    "spawned",
     "action_mask",
     "episode_return",
     "episode_length",

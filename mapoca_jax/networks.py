@@ -20,13 +20,15 @@ critic's ``max_agents`` ``N``.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-# Kaiming-normal (He) initialisation, as ML-Agents uses for its linear layers.
+# Kaiming-normal (He) initialisation with the ReLU gain, variance 2 / fan_in: the
+# kernels' ``default`` init (ML-Agents' Kaiming layers use gain 1; see ``INITS``).
 kaiming = nn.initializers.variance_scaling(2.0, "fan_in", "normal")
 MASKED_LOGIT = -1e9  # logit of an unavailable action: finite, so no NaN anywhere
 MASKED_SCORE = -1e6  # attention score of a masked key (ML-Agents' choice)
@@ -81,6 +83,61 @@ def dense_dot_general(x, w, dimension_numbers, precision=None, preferred_element
     return matmul(x, w)
 
 
+# The initialisations of every network here (``TrainConfig.init``, ``--init``):
+#
+# ``default``: every kernel Kaiming-normal with the ReLU gain (``kaiming``), except
+# the actor's logits, normal with standard deviation 0.01.
+#
+# ``mlagents``: as ML-Agents initialises MA-POCA's networks (release 1.1.0,
+# ``ml-agents/mlagents/trainers/torch_entities/``). Its ``linear_layer`` (layers.py
+# 32-59) draws the kernel from one of its ``Initialization`` schemes (Xavier-Glorot
+# uniform unless told), Kaiming ones with ``nonlinearity="linear"`` (gain 1,
+# variance 1 / fan_in), multiplies it by ``kernel_gain`` and zeroes the bias;
+# ``LinearEncoder`` (layers.py 133-169), the Swish MLP, uses Kaiming-normal with
+# gain 1.0 unless told. So, by role (see :func:`layer_init`):
+#
+# * ``body``: the actor's MLP (``NetworkBody``'s encoder, networks.py 211-213) and
+#   the MLPs of the baselines' value critics: Kaiming-normal, gain 1, std
+#   ``1 / sqrt(fan_in)``;
+# * ``policy``: the actor's logits (``MultiCategoricalDistribution``,
+#   distributions.py 209-215): Kaiming-normal, gain 0.1, std ``0.1 / sqrt(fan_in)``;
+# * ``value``: value heads (``ValueHeads``, decoders.py 14, the default
+#   ``linear_layer``; POCA's on ``hidden + 1`` inputs, poca/optimizer_torch.py 77):
+#   Xavier-Glorot uniform, bound ``sqrt(6 / (fan_in + fan_out))``;
+# * ``entity``: the POCA critic's observation and observation-action encoders
+#   (``EntityEmbedding``, attention.py 136-142) and ``attention``: the query,
+#   key, value and output kernels of its self-attention (attention.py 208-232):
+#   normal with std ``sqrt(0.125 / H)``, ``H`` the embedding size (T-Fixup);
+# * ``critic_body``: the POCA critic's MLP after the attention
+#   (``MultiAgentNetworkBody.linear_encoder``, networks.py 303-308):
+#   Kaiming-normal with gain ``sqrt(0.125 / H)``, std ``sqrt(0.125 / H) / sqrt(fan_in)``.
+#
+# Every bias is zero in both. The baselines' critics have no ML-Agents
+# counterpart; under ``mlagents`` they are built as its PPO ``ValueNetwork`` is
+# (a ``body`` MLP and a ``value`` head; COMA's Q head is a value head with one
+# output per action).
+INITS = ("default", "mlagents")
+_ROLES = ("body", "policy", "value", "entity", "attention", "critic_body")
+
+
+def layer_init(init: str, role: str, width: int = 0):
+    """The kernel initialiser of a layer of ``role`` (one of ``_ROLES``) under the
+    initialisation ``init`` (one of ``INITS``); ``width`` is the embedding size
+    ``H`` the ``entity``, ``attention`` and ``critic_body`` roles scale with."""
+    if init not in INITS:
+        raise ValueError(f"unknown init {init!r}; choose one of: {', '.join(INITS)}")
+    if role not in _ROLES:
+        raise ValueError(f"unknown layer role {role!r}; choose one of: {', '.join(_ROLES)}")
+    if init == "default":
+        return nn.initializers.normal(0.01) if role == "policy" else kaiming
+    if role in ("entity", "attention"):
+        return nn.initializers.normal(stddev=(0.125 / width) ** 0.5)
+    if role == "value":
+        return nn.initializers.variance_scaling(1.0, "fan_avg", "uniform")
+    gain = {"body": 1.0, "policy": 0.1}.get(role) or (0.125 / width) ** 0.5  # critic_body
+    return nn.initializers.variance_scaling(gain**2, "fan_in", "normal")
+
+
 def Dense(features: int, kernel_init=None, **kwargs) -> nn.Dense:
     """``nn.Dense`` (Kaiming-normal init unless given) whose product is :func:`matmul`."""
     return nn.Dense(
@@ -102,14 +159,16 @@ def masked_mean(x: jax.Array, mask: jax.Array, axis: int = -2) -> jax.Array:
 
 
 class MLP(nn.Module):
-    """Dense layers with Swish activations and Kaiming-normal init."""
+    """Dense layers with Swish activations and Kaiming-normal init (``kernel_init``
+    for every kernel, if given)."""
 
     features: Sequence[int]
+    kernel_init: Any = None
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         for width in self.features:
-            x = nn.swish(Dense(width)(x))
+            x = nn.swish(Dense(width, kernel_init=self.kernel_init)(x))
         return x
 
 
@@ -117,16 +176,17 @@ class Actor(nn.Module):
     """Decentralised policy on an agent's own observation (parameters shared).
 
     ``obs [..., D]``, ``action_mask [..., U]`` -> logits ``[..., U]`` in which
-    unavailable actions have logit ``MASKED_LOGIT``."""
+    unavailable actions have logit ``MASKED_LOGIT``. ``init_scheme``: one of ``INITS``."""
 
     num_actions: int
     hidden: int = 64
     layers: int = 2
+    init_scheme: str = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
-        x = MLP([self.hidden] * self.layers)(obs)
-        logits = Dense(self.num_actions, kernel_init=nn.initializers.normal(0.01))(x)
+        x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(obs)
+        logits = Dense(self.num_actions, kernel_init=layer_init(self.init_scheme, "policy"))(x)
         return jnp.where(action_mask, logits, MASKED_LOGIT)
 
 
@@ -151,10 +211,11 @@ class _Linear(nn.Module):
     several layers on the same input can run as one matrix product."""
 
     features: int
+    kernel_init: Any = kaiming
 
     @nn.compact
     def __call__(self, in_features: int) -> tuple[jax.Array, jax.Array]:
-        kernel = self.param("kernel", kaiming, (in_features, self.features))
+        kernel = self.param("kernel", self.kernel_init, (in_features, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         return kernel, bias
 
@@ -172,18 +233,20 @@ class ResidualSelfAttention(nn.Module):
     entities taken from one of two versions (``own`` or ``other``). Everything
     per entity (LayerNorm, queries, keys, values) is computed once per version, and
     the scores once per pair of versions (``4 N^2`` per head); only the softmax, the
-    mixing and what follows are per set."""
+    mixing and what follows are per set. ``init_scheme``: one of ``INITS``."""
 
     embed: int
     heads: int = 4
+    init_scheme: str = "default"
 
     def setup(self) -> None:
         if self.embed % self.heads:
             raise ValueError(f"embedding size {self.embed} is not divisible by {self.heads} heads")
-        self.query = _Linear(self.embed)
-        self.key = _Linear(self.embed)
-        self.value = _Linear(self.embed)
-        self.out_kernel = self.param("out_kernel", kaiming, (self.embed, self.embed))
+        weights = layer_init(self.init_scheme, "attention", self.embed)
+        self.query = _Linear(self.embed, weights)
+        self.key = _Linear(self.embed, weights)
+        self.value = _Linear(self.embed, weights)
+        self.out_kernel = self.param("out_kernel", weights, (self.embed, self.embed))
         self.out_bias = self.param("out_bias", nn.initializers.zeros, (self.embed,))
 
     def _entities(self, x: jax.Array):
@@ -344,20 +407,22 @@ class POCACritic(nn.Module):
     The value's set and the ``A`` baseline sets go through the attention, the pool,
     the body and the head together, as ``A + 1`` sets of the same ``A`` entities
     (:func:`counterfactual_sets`); every entity's encodings, queries, keys and values
-    are computed once for all of them."""
+    are computed once for all of them. ``init_scheme``: one of ``INITS``."""
 
     num_actions: int
     max_agents: int
     hidden: int = 64
     layers: int = 2
     heads: int = 4
+    init_scheme: str = "default"
 
     def setup(self) -> None:
-        self.obs_encoder = Dense(self.hidden)
-        self.obs_action_encoder = Dense(self.hidden)
-        self.attention = ResidualSelfAttention(self.hidden, self.heads)
-        self.body = MLP([self.hidden] * self.layers)
-        self.head = Dense(1)
+        H = self.hidden
+        self.obs_encoder = Dense(H, kernel_init=layer_init(self.init_scheme, "entity", H))
+        self.obs_action_encoder = Dense(H, kernel_init=layer_init(self.init_scheme, "entity", H))
+        self.attention = ResidualSelfAttention(H, self.heads, self.init_scheme)
+        self.body = MLP([H] * self.layers, layer_init(self.init_scheme, "critic_body", H))
+        self.head = Dense(1, kernel_init=layer_init(self.init_scheme, "value"))
 
     def _readout(self, attended: jax.Array, mask: jax.Array) -> jax.Array:
         """Attended entities ``[..., N, H]``, ``mask [..., N]`` (broadcastable) -> scalar ``[...]``."""
@@ -393,15 +458,21 @@ class POCACritic(nn.Module):
 # -- building blocks of the baselines' critics ----------------------------------------
 
 
-def absorbing_state(obs: jax.Array, active: jax.Array) -> jax.Array:
+def absorbing_state(obs: jax.Array, active: jax.Array, spawned: jax.Array) -> jax.Array:
     """The fixed-size input of an absorbing-state critic: every slot is present.
 
-    ``obs [..., A, D]``, ``active [..., A]`` -> ``[..., A, D + 1]``: a live slot is
-    ``[o^i, 0]``, a dead or absent slot the absorbing state ``[0, ..., 0, 1]`` (zero
-    observation plus a "dead" flag), whatever its observation held. Nothing is
-    masked downstream: the critic sees dead slots as entities like any other."""
+    ``obs [..., A, D]``, ``active [..., A]``, ``spawned [..., A]`` -> ``[..., A, D + 2]``:
+    a live slot is ``[o^i, 0, new^i]`` with ``new^i = 1`` where the slot's agent was
+    just created (so a slot refilled in the step its agent left reads as a new
+    agent, not as the old one living on), a dead or absent slot the absorbing state
+    ``[0, ..., 0, 1, 0]`` (zero observation plus a "dead" flag), whatever its
+    observation held. Nothing is masked downstream: the critic sees dead slots as
+    entities like any other."""
     live = active[..., None]
-    return jnp.concatenate([jnp.where(live, obs, 0.0), (~live).astype(obs.dtype)], axis=-1)
+    new = (spawned & active)[..., None]
+    return jnp.concatenate(
+        [jnp.where(live, obs, 0.0), (~live).astype(obs.dtype), new.astype(obs.dtype)], axis=-1
+    )
 
 
 def flatten_agents(x: jax.Array) -> jax.Array:
@@ -413,11 +484,14 @@ class ValueMLP(nn.Module):
     """A scalar head on an MLP: ``x [..., F] -> [...]`` (Swish, Kaiming init).
 
     The baselines' value functions: on an agent's own observation (IPPO), on the
-    concatenated absorbing-state observations (MAPPO, COMA's state value)."""
+    concatenated absorbing-state observations (MAPPO, COMA's state value).
+    ``init_scheme``: one of ``INITS``."""
 
     hidden: int = 64
     layers: int = 2
+    init_scheme: str = "default"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        return Dense(1)(MLP([self.hidden] * self.layers)(x))[..., 0]
+        x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(x)
+        return Dense(1, kernel_init=layer_init(self.init_scheme, "value"))(x)[..., 0]

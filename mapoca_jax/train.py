@@ -34,7 +34,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -53,13 +53,79 @@ from mapoca_jax.algos.common import (
     ppo_policy_loss,
     sample_categorical,
 )
-from mapoca_jax.networks import Actor
+from mapoca_jax.networks import INITS, Actor
+
+PRESETS = ("none", "paper")
+# The paper's trainer settings (ML-Agents' POCA configuration): its buffer and
+# batch are counted in agent experiences; see ``preset_fields``.
+PAPER_AGENT_BUFFER, PAPER_AGENT_BATCH, PAPER_TIME_HORIZON = 10240, 1024, 64
+PAPER = dict(
+    learning_rate=3e-4,
+    hidden=256,
+    layers=2,
+    num_epochs=3,
+    ent_coef=0.01,
+    clip_eps=0.2,
+    gae_lambda=0.95,
+    gamma=0.99,
+    init="mlagents",
+)
+
+
+def preset_fields(
+    name: str, env: str, env_kwargs: tuple = (), num_steps: int | None = None
+) -> dict[str, Any]:
+    """The ``TrainConfig`` fields preset ``name`` sets for environment ``env``
+    (``{}`` for "none"; ``ValueError`` for an unknown name or environment).
+
+    "paper" (see ``TrainConfig``): the settings of ``PAPER``, ``num_steps`` 64
+    (or the one given), ``num_minibatches = buffer / batch = 10``, and
+    ``num_envs`` such that a batch holds about ``PAPER_AGENT_BUFFER`` agent slots
+    (``env.num_agents`` per env-step), a multiple of ``10 / gcd(num_steps, 10)``
+    so that the minibatches divide it."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose one of: {', '.join(PRESETS)}")
+    if name == "none":
+        return {}
+    agents = envs.make(env, **dict(env_kwargs)).num_agents
+    T = PAPER_TIME_HORIZON if num_steps is None else num_steps
+    minibatches = PAPER_AGENT_BUFFER // PAPER_AGENT_BATCH
+    step = minibatches // math.gcd(T, minibatches)  # num_envs * T divides into the minibatches
+    num_envs = max(1, round(PAPER_AGENT_BUFFER / (T * agents * step))) * step
+    return {
+        **PAPER,
+        "num_steps": T,
+        "num_envs": num_envs,
+        "num_minibatches": minibatches,
+        "preset": name,
+    }
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Every setting of a run. Sizes and counts are static (they shape the
-    program); the floats in ``HParams`` may vary across a vmapped sweep."""
+    program); the floats in ``HParams`` may vary across a vmapped sweep.
+
+    ``preset`` records which preset the fields were filled from ("none", or
+    "paper": :func:`preset_fields`, which the command line applies before flags
+    given explicitly); it sets nothing by itself. ``init`` is the networks'
+    initialisation, one of ``networks.INITS`` ("default", or ML-Agents'
+    "mlagents"; see ``mapoca_jax/networks.py``).
+
+    The ``paper`` preset is the paper's (ML-Agents' POCA) trainer settings:
+    learning rate 3e-4 (constant, as every setting here), 2 hidden layers of 256,
+    3 epochs, beta (``ent_coef``) 0.01, epsilon (``clip_eps``) 0.2, lambda 0.95,
+    gamma 0.99, ``init="mlagents"``; ML-Agents' buffer of 10240 and batch of 1024
+    agent experiences with time horizon 64 become, in this trainer's env-steps of
+    ``A = env.num_agents`` slots each, ``num_steps = 64``, ``num_minibatches = 10``
+    and ``num_envs`` the multiple of 5 nearest ``10240 / (64 A)`` (so the 10
+    minibatches divide the batch): 55 envs for 3 agents (3520 env-steps, 10560
+    agent slots, minibatches of 1056), 25 for 6 (1600 env-steps, 9600 slots,
+    minibatches of 960). The count is of slots, not of live agents: the live
+    count depends on the policy (Baton Pass starts each episode with one agent,
+    Dungeon Escape loses one), so a batch holds at most the paper's experiences.
+    With another ``num_steps``, ``num_envs`` is rounded to the multiple of
+    ``10 / gcd(num_steps, 10)`` nearest ``10240 / (num_steps A)``."""
 
     env: str = "dungeon_escape"
     algo: str = "mapoca"
@@ -92,6 +158,8 @@ class TrainConfig:
     # Devices the environment batch is sharded over (0: all of every process). The
     # math is the same on any number; 1 compiles the plain single-device program.
     devices: int = 1
+    init: str = "default"  # the networks' initialisation: networks.INITS
+    preset: str = "none"  # the preset the fields were filled from: PRESETS
 
     @property
     def batch_size(self) -> int:
@@ -151,6 +219,10 @@ class TrainConfig:
             raise ValueError(f"unknown prng_impl {self.prng_impl!r}; choose one of: {', '.join(PRNG_IMPLS)}")
         if self.hidden % self.heads:
             raise ValueError(f"hidden ({self.hidden}) must be divisible by heads ({self.heads})")
+        if self.init not in INITS:
+            raise ValueError(f"unknown init {self.init!r}; choose one of: {', '.join(INITS)}")
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}; choose one of: {', '.join(PRESETS)}")
         for name, lo, hi in (("gamma", 0.0, 1.0), ("gae_lambda", 0.0, 1.0)):
             value = getattr(self, name)
             if not lo <= value <= hi:
@@ -172,6 +244,7 @@ class RunnerState:
     env_state: Any  # [B, ...]
     obs: jax.Array  # [B, A, D]
     active: jax.Array  # [B, A]
+    spawned: jax.Array  # [B, A] the agents of obs that are new (TimeStep.spawned)
     action_mask: jax.Array  # [B, A, U]
     key: jax.Array
     episode_return: jax.Array  # [B] running team return of the current episodes
@@ -237,7 +310,7 @@ def shuffle_order(key: jax.Array, n: int) -> jax.Array:
 def make_trainer(config: TrainConfig) -> Trainer:
     env = envs.make(config.env, **dict(config.env_kwargs))
     algo = algos.make(config.algo, env, config)
-    actor = Actor(env.num_actions, hidden=config.hidden, layers=config.layers)
+    actor = Actor(env.num_actions, hidden=config.hidden, layers=config.layers, init_scheme=config.init)
     B, T, A = config.num_envs, config.num_steps, env.num_agents
     M = config.batch_size // config.num_minibatches
 
@@ -265,6 +338,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             env_state=env_state,
             obs=ts.obs,
             active=ts.active,
+            spawned=ts.spawned,
             action_mask=ts.action_mask,
             key=key,
             episode_return=jnp.zeros((B,), jnp.float32),
@@ -284,6 +358,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         transition = Trajectory(
             obs=rs.obs,
             active=rs.active,
+            spawned=rs.spawned,
             action_mask=rs.action_mask,
             action=action,
             log_prob=jnp.where(rs.active, log_prob, 0.0),
@@ -292,6 +367,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             terminated=ts.terminated,
             truncated=ts.truncated,
             next_active=ts.final_active,
+            next_spawned=ts.final_spawned,
             critic={},
         )
         # Episode statistics, reduced to scalars at once (nothing piles up):
@@ -311,6 +387,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             env_state=env_state,
             obs=ts.obs,
             active=ts.active,
+            spawned=ts.spawned,
             action_mask=ts.action_mask,
             key=key,
             episode_return=jnp.where(done, 0.0, episode_return),
@@ -325,9 +402,9 @@ def make_trainer(config: TrainConfig) -> Trainer:
         # The critic's rollout outputs for the whole segment at once ([T, B, ...]),
         # with the parameters that collected it: the same numbers as evaluating it
         # inside the scan, in T times fewer, T times larger products.
-        critic_out = algo.rollout(
-            critic_params, traj.obs, traj.action, traj.active, next_obs, traj.next_active, policy
-        )
+        current = (traj.obs, traj.action, traj.active, traj.spawned)
+        true_next = (next_obs, traj.next_active, traj.next_spawned)
+        critic_out = algo.rollout(critic_params, *current, *true_next, policy)
         return rs, traj.replace(critic=critic_out), jax.tree.map(jnp.sum, stats)
 
     def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
@@ -485,6 +562,14 @@ def build_parser() -> argparse.ArgumentParser:
         "checkpoint_every": "updates between resumable checkpoints",
         "keep_checkpoints": "how many of the latest checkpoints to keep",
         "devices": "devices to shard the environment batch over: N or 'all'",
+        "init": f"initialisation of the networks: {', '.join(INITS)} "
+        "(mlagents: as ML-Agents' POCA networks, see mapoca_jax/networks.py)",
+        "preset": f"start from a preset: {', '.join(PRESETS)}. paper: the paper's (ML-Agents') "
+        "trainer settings: lr 3e-4, hidden 256, 2 layers, 3 epochs, ent-coef 0.01, clip-eps 0.2, "
+        "lambda 0.95, gamma 0.99, --init mlagents, and ML-Agents' buffer 10240 / batch 1024 agent "
+        "experiences with time horizon 64 as num-steps 64, num-minibatches 10 and num-envs the "
+        "multiple of 5 nearest 10240 / (64 A) for A = the env's agent slots (55 for 3, 25 for 6). "
+        "Flags given explicitly override the preset",
     }
     for field in dataclasses.fields(TrainConfig):
         if field.name == "env_kwargs":
@@ -533,11 +618,18 @@ def _devices(text: str) -> int:
 DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "mapoca_jax", "xla")
 
 
-def config_from_args(args: argparse.Namespace) -> TrainConfig:
+def config_from_args(args: argparse.Namespace, given: Collection[str] = ()) -> TrainConfig:
+    """The ``TrainConfig`` of parsed flags: the preset ``args.preset`` names fills
+    in every field whose flag is not in ``given`` (the destinations of the flags
+    on the command line, :func:`_explicit_flags`)."""
     values = {
         f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "env_kwargs"
     }
-    return TrainConfig(**values, env_kwargs=_parse_env_kwargs(args.env_kw))
+    env_kwargs = _parse_env_kwargs(args.env_kw)
+    steps = values["num_steps"] if "num_steps" in given else None
+    fills = preset_fields(values["preset"], values["env"], env_kwargs, steps)
+    values.update({k: v for k, v in fills.items() if k not in given})
+    return TrainConfig(**values, env_kwargs=env_kwargs)
 
 
 def config_from_dict(raw: Any, where: str = "config") -> TrainConfig:
@@ -937,7 +1029,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not checkpoint.Checkpointer(os.path.join(out, "checkpoints")).steps():
                 raise ValueError(f"--resume: no checkpoint in {os.path.join(out, 'checkpoints')}")
         else:
-            config = config_from_args(args)
+            config = config_from_args(args, _explicit_flags(parser, argv))
             stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
             out = getattr(args, "out", None) or os.path.join(
                 "runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mapoca_jax import algos
-from mapoca_jax.algos import absorbing, coma, common, mappo
+from mapoca_jax.algos import absorbing, coma, common, ippo, mappo
 from mapoca_jax.networks import Actor, POCACritic, ValueMLP, absorbing_state
 from mapoca_jax.train import TrainConfig, make_train, make_trainer
 
@@ -47,14 +47,18 @@ def _hparams(gamma=0.9, lam=0.5, vf_coef=0.5):
     return common.HParams(f(1e-3), f(0.01), f(0.2), f(gamma), f(lam), f(vf_coef))
 
 
-def _traj(active, next_active, group_reward, terminated, truncated, critic):
-    """A ``[T, B=1, A]`` trajectory from per-step lists."""
+def _traj(active, next_active, group_reward, terminated, truncated, critic, next_spawned=None):
+    """A ``[T, B=1, A]`` trajectory from per-step lists (by default no agent is
+    created within it: ``spawned`` and ``next_spawned`` all false)."""
     active = jnp.asarray(active, bool)[:, None]
     T = active.shape[0]
     n_agents = active.shape[-1]
+    next_spawned = jnp.zeros_like(active) if next_spawned is None else jnp.asarray(next_spawned, bool)
+    next_spawned = next_spawned.reshape(active.shape)
     return common.Trajectory(
         obs=jnp.zeros((T, 1, n_agents, D)),
         active=active,
+        spawned=jnp.zeros_like(active),
         action_mask=jnp.ones((T, 1, n_agents, U), bool),
         action=jnp.zeros((T, 1, n_agents), jnp.int32),
         log_prob=jnp.zeros((T, 1, n_agents)),
@@ -63,6 +67,7 @@ def _traj(active, next_active, group_reward, terminated, truncated, critic):
         terminated=jnp.asarray(terminated, bool)[:, None],
         truncated=jnp.asarray(truncated, bool)[:, None],
         next_active=jnp.asarray(next_active, bool)[:, None],
+        next_spawned=next_spawned,
         critic={k: jnp.asarray(v, jnp.float32)[:, None] for k, v in critic.items()},
     )
 
@@ -154,16 +159,48 @@ def test_ippo_returns_by_hand_no_posthumous_credit_and_newcomers_start_afresh():
     np.testing.assert_allclose(np.asarray(adv[:, 0])[live], (want - value)[live], rtol=1e-6)
 
 
+def test_ippo_return_stops_where_a_slot_is_vacated_and_refilled_in_one_step():
+    # Two slots, both live at every step. At t = 0 slot 0's agent leaves and a new
+    # agent takes the slot in the same step (next_spawned); truncated at t = 2.
+    #   slot 0: G_0 = 0.1 (the old agent's return ends: bootstrap 0),
+    #           G_2 = 1.0 + 0.9 * 9 = 9.1, G_1 = 0.2 + 0.9 * (0.5 * 7 + 0.5 * 9.1) = 7.445
+    #           (the newcomer's own); taken as one agent living on, G_0 would be
+    #           0.1 + 0.9 * (0.5 * 5 + 0.5 * 7.445) = 5.70025;
+    #   slot 1 as in the test above.
+    value = [[0.5, 0.4], [0.0, 0.6], [0.3, 0.7]]
+    steps = dict(
+        active=[[1, 1], [1, 1], [1, 1]],
+        next_active=[[1, 1], [1, 1], [1, 1]],
+        group_reward=[0.1, 0.2, 1.0],
+        terminated=[0, 0, 0],
+        truncated=[0, 0, 1],
+        critic={"value": value, "next_value": [[5.0, 1.0], [7.0, 2.0], [9.0, 3.0]]},
+    )
+    traj = _traj(**steps, next_spawned=[[1, 0], [0, 0], [0, 0]])
+    term, end = ippo.agent_episode_ends(traj)
+    np.testing.assert_array_equal(term[:, 0], [[True, False], [False, False], [False, False]])
+    np.testing.assert_array_equal(end[:, 0], [[True, False], [False, False], [True, True]])
+    tgt, adv, _ = _algo("ippo").targets(traj, _hparams(), {})
+    want = np.array([[0.1, 1.79425], [7.445, 2.765], [9.1, 3.7]])
+    np.testing.assert_allclose(tgt["agent_return"][:, 0], want, rtol=1e-6)
+    np.testing.assert_allclose(adv[:, 0], want - np.array(value), rtol=1e-6)
+    # Without the identity the slot's return runs on into the newcomer's life.
+    living_on, _, _ = _algo("ippo").targets(_traj(**steps), _hparams(), {})
+    np.testing.assert_allclose(living_on["agent_return"][0, 0, 0], 5.70025, rtol=1e-6)
+
+
 def _minibatch(key, M=6):
-    """A flattened minibatch ``[M, A, ...]`` with inactive slots and one step with
-    no live agent at all (padding)."""
-    k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+    """A flattened minibatch ``[M, A, ...]`` with inactive slots, new agents in
+    about half the live ones, and one step with no live agent at all (padding)."""
+    k1, k2, k3, k4, k5, k6, k7 = jax.random.split(key, 7)
     active = jax.random.bernoulli(k1, 0.6, (M, A)).at[:-1, 0].set(True).at[-1].set(False)
     obs = jnp.where(active[..., None], jax.random.normal(k2, (M, A, D)), 0.0)
     action = jnp.where(active, jax.random.randint(k3, (M, A), 0, U), 0)
+    spawned = active & jax.random.bernoulli(k6, 0.5, (M, A)).at[0, 0].set(True).at[1, 0].set(False)
     return common.Trajectory(
         obs=obs,
         active=active,
+        spawned=spawned,
         action_mask=jnp.broadcast_to(active[..., None], (M, A, U)),
         action=action,
         log_prob=jnp.where(active, -jax.random.uniform(k4, (M, A)), 0.0),
@@ -172,6 +209,7 @@ def _minibatch(key, M=6):
         terminated=jnp.zeros((M,), bool),
         truncated=jnp.zeros((M,), bool),
         next_active=active,
+        next_spawned=active & jax.random.bernoulli(k7, 0.5, (M, A)),
         critic={},
     ), {
         "group_return": jax.random.normal(k5, (M,)),
@@ -243,7 +281,9 @@ def test_critic_losses_by_hand():
     algo = _fast("mappo")
     params = _with_value_norm(_params("mappo"))
     loss, m = algo.critic_loss(params, batch, tgt, hp)
-    s = np.concatenate([np.where(live[..., None], obs, 0.0), (~live)[..., None]], -1).reshape(len(G), -1)
+    new = np.asarray(batch.spawned) & live
+    x = np.concatenate([np.where(live[..., None], obs, 0.0), (~live)[..., None], new[..., None]], -1)
+    s = x.reshape(len(G), -1)
     v = np.asarray(ValueMLP(16, 2).apply(params["net"], jnp.asarray(s)))
     want = mean_over(((G - 0.7) / 2.0 - v) ** 2, any_live)
     np.testing.assert_allclose(m["value_loss"], want, rtol=1e-5)
@@ -253,7 +293,8 @@ def test_critic_losses_by_hand():
     algo = _fast("coma")
     params = _params("coma")
     loss, m = algo.critic_loss(params, batch, tgt, hp)
-    q = np.asarray(coma.COMACritic(U, 16, 2).apply(params["q"], batch.obs, batch.action, batch.active))
+    q_inputs = (batch.obs, batch.action, batch.active, batch.spawned)
+    q = np.asarray(coma.COMACritic(U, 16, 2).apply(params["q"], *q_inputs))
     Vs = np.asarray(ValueMLP(16, 2).apply(params["v"], jnp.asarray(s)))
     taken = np.take_along_axis(q, np.asarray(batch.action)[..., None], -1)[..., 0]
     value_loss = mean_over((G - Vs) ** 2, any_live)
@@ -262,14 +303,13 @@ def test_critic_losses_by_hand():
     np.testing.assert_allclose(m["q_loss"], q_loss, rtol=1e-5)
     np.testing.assert_allclose(loss, 0.5 * (value_loss + 0.5 * q_loss), rtol=1e-5)
 
-    # MA-POCA with absorbing states: the POCA critic on [o, dead] with nothing masked
-    # (the same loss as MA-POCA's, whose critic test_mapoca covers).
+    # MA-POCA with absorbing states: the POCA critic on [o, dead, new] with nothing
+    # masked (the same loss as MA-POCA's, whose critic test_mapoca covers).
     algo = _fast("mapoca_absorbing")
     params = _params("mapoca_absorbing")
     loss, m = algo.critic_loss(params, batch, tgt, hp)
     critic = POCACritic(num_actions=U, max_agents=A, hidden=16, layers=2, heads=4)
-    x = jnp.asarray(s.reshape(len(G), A, D + 1))
-    V, b = jax.jit(critic.apply)(params, x, batch.action, jnp.ones_like(batch.active))
+    V, b = jax.jit(critic.apply)(params, jnp.asarray(x), batch.action, jnp.ones_like(batch.active))
     value_loss = mean_over((G - np.asarray(V)) ** 2, any_live)
     baseline_loss = mean_over((G[:, None] - np.asarray(b)) ** 2, live)
     np.testing.assert_allclose(m["value_loss"], value_loss, rtol=1e-5)
@@ -316,8 +356,9 @@ def test_coma_baseline_equals_a_brute_force_sum_over_own_actions():
     obs = jnp.where(active[..., None], jax.random.normal(k2, (B, A, D)), 0.0)
     actions = jnp.where(active, jax.random.randint(k3, (B, A), 0, U), 0)
     policy = jax.nn.softmax(3.0 * jax.random.normal(k4, (B, A, U)), axis=-1)
-    out = algo.rollout(params, obs, actions, active, obs, active, policy)
-    q_apply = jax.jit(coma.COMACritic(U, 16, 2).apply)
+    spawned = active.at[:, 0].set(False)
+    out = algo.rollout(params, obs, actions, active, spawned, obs, active, spawned, policy)
+    q_apply = jax.jit(lambda p, o, a, live: coma.COMACritic(U, 16, 2).apply(p, o, a, live, spawned))
 
     want = np.zeros((B, A))
     for j in range(A):
@@ -437,6 +478,8 @@ def test_padding_slots_change_neither_the_loss_nor_its_gradient(name):
         log_prob=pad(batch.log_prob, 5.0 * jax.random.normal(k[2], (M, P))),
         reward=pad(batch.reward, jnp.zeros((M, P))),
         next_active=pad(batch.next_active, jnp.zeros((M, P), bool)),
+        spawned=pad(batch.spawned, jnp.zeros((M, P), bool)),
+        next_spawned=pad(batch.next_spawned, jnp.zeros((M, P), bool)),
     )
     padded_tgt = {**tgt, "agent_return": pad(tgt["agent_return"], 1e3 * jax.random.normal(k[3], (M, P)))}
     padded_adv = pad(adv, 1e3 * jax.random.normal(k[4], (M, P)))
@@ -456,10 +499,10 @@ def test_every_baseline_is_finite_when_nothing_is_live(name):
     obs = jnp.zeros((2, A, D))
     none = jnp.zeros((2, A), bool)
     acts = jnp.zeros((2, A), jnp.int32)
-    out = algo.rollout(params, obs, acts, none, obs, none, jnp.full((2, A, U), 1.0 / U))
+    out = algo.rollout(params, obs, acts, none, none, obs, none, none, jnp.full((2, A, U), 1.0 / U))
     assert all(np.all(np.isfinite(v)) for v in jax.tree.leaves(out))
     batch, tgt = _minibatch(jax.random.PRNGKey(0), M=2)
-    batch = batch.replace(obs=obs, active=none, action=acts, log_prob=jnp.zeros((2, A)))
+    batch = batch.replace(obs=obs, active=none, spawned=none, action=acts, log_prob=jnp.zeros((2, A)))
     grads = jax.jit(jax.grad(lambda p: algo.critic_loss(p, batch, tgt, hp)[0]))(params)
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
 
@@ -467,14 +510,17 @@ def test_every_baseline_is_finite_when_nothing_is_live(name):
 # -- absorbing inputs -----------------------------------------------------------------
 
 
-def test_absorbing_state_is_zero_observation_plus_dead_flag():
+def test_absorbing_state_is_zero_observation_plus_dead_and_new_agent_flags():
     obs = jnp.arange(2 * 3 * 2, dtype=jnp.float32).reshape(2, 3, 2) + 1.0
     active = jnp.array([[True, False, True], [False, False, True]])
-    x = absorbing_state(obs, active)
-    assert x.shape == (2, 3, 3)
-    np.testing.assert_array_equal(x[0, 1], [0.0, 0.0, 1.0])
-    np.testing.assert_array_equal(x[0, 0], [1.0, 2.0, 0.0])
-    np.testing.assert_array_equal(x[..., -1], ~active)
+    spawned = jnp.array([[False, True, True], [True, False, True]])  # a dead slot's flag is dropped
+    x = absorbing_state(obs, active, spawned)
+    assert x.shape == (2, 3, 4)
+    np.testing.assert_array_equal(x[0, 1], [0.0, 0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(x[0, 0], [1.0, 2.0, 0.0, 0.0])
+    np.testing.assert_array_equal(x[0, 2], [5.0, 6.0, 0.0, 1.0])
+    np.testing.assert_array_equal(x[..., -2], ~active)
+    np.testing.assert_array_equal(x[..., -1], spawned & active)
 
 
 @pytest.mark.parametrize("name, module", [("mapoca_absorbing", absorbing), ("coma", coma), ("mappo", mappo)])
@@ -491,13 +537,46 @@ def test_absorbing_critics_see_dead_slots(name, module, monkeypatch):
     policy = jnp.full(batch.action_mask.shape, 1.0 / U)
 
     def outputs(probe):
-        monkeypatch.setattr(module, "absorbing_state", lambda o, a: absorbing_state(o, a) + probe)
-        out = algo.rollout(params, batch.obs, batch.action, batch.active, batch.obs, batch.active, policy)
+        monkeypatch.setattr(module, "absorbing_state", lambda o, a, n: absorbing_state(o, a, n) + probe)
+        current = (batch.obs, batch.action, batch.active, batch.spawned)
+        out = algo.rollout(params, *current, batch.obs, batch.active, batch.spawned, policy)
         return sum(jnp.sum(v) for v in jax.tree.leaves(out))
 
-    g = np.asarray(jax.jit(jax.grad(outputs))(jnp.zeros(batch.obs.shape[:-1] + (D + 1,))))
+    g = np.asarray(jax.jit(jax.grad(outputs))(jnp.zeros(batch.obs.shape[:-1] + (D + 2,))))
     sensitivity = np.abs(g).sum(-1)  # [M, A]
     assert np.all(sensitivity[np.asarray(dead)] > 0.0)
+
+
+@pytest.mark.parametrize("name", ["mapoca_absorbing", "coma", "mappo"])
+def test_absorbing_critics_tell_a_new_agent_from_one_living_on(name):
+    """Marking a live slot's agent as new moves the outputs on the current
+    observation (``spawned``), and on the next one only the bootstrap value
+    (``next_spawned``)."""
+    params = _params(name)
+    if name == "mappo":
+        params = _with_value_norm(params)
+    batch, _ = _minibatch(jax.random.PRNGKey(10))
+    policy = jnp.full(batch.action_mask.shape, 1.0 / U)
+    rollout = _fast(name).rollout
+    old = jnp.zeros_like(batch.active)
+    new = batch.active.at[:, 1:].set(False)  # slot 0, live at every step but the padding one
+
+    def outputs(spawned, next_spawned):
+        current = (batch.obs, batch.action, batch.active, spawned)
+        return rollout(params, *current, batch.obs, batch.active, next_spawned, policy)
+
+    live = np.asarray(batch.active[:, 0])
+
+    def moved(a, b):
+        """``[M]``: the largest change of one output at each step."""
+        return np.abs(np.asarray(a) - np.asarray(b)).reshape(len(live), -1).max(-1)
+
+    base, now_new, next_new = outputs(old, old), outputs(new, old), outputs(old, new)
+    for key in base.keys() - {"next_value"}:
+        assert np.all(moved(now_new[key], base[key])[live] > 1e-6), key
+        np.testing.assert_array_equal(next_new[key], base[key])
+    assert np.all(moved(next_new["next_value"], base["next_value"])[live] > 1e-6)
+    np.testing.assert_array_equal(now_new["next_value"], base["next_value"])
 
 
 def test_mapoca_critic_does_not_see_dead_slots_but_its_absorbing_ablation_does():
@@ -505,13 +584,14 @@ def test_mapoca_critic_does_not_see_dead_slots_but_its_absorbing_ablation_does()
     batch, _ = _minibatch(jax.random.PRNGKey(9))
     pad = lambda x, v: jnp.concatenate([x, jnp.full(x.shape[:1] + (2,) + x.shape[2:], v, x.dtype)], 1)
     obs, act, active = batch.obs, batch.action, batch.active
-    big = (pad(obs, 0.0), pad(act, 0), pad(active, False))
+    spawned = batch.spawned
+    big = (pad(obs, 0.0), pad(act, 0), pad(active, False), pad(spawned, False))
     policy = jnp.full((obs.shape[0], A + 2, U), 1.0 / U)
     for name, same in (("mapoca", True), ("mapoca_absorbing", False)):
         params = _params(name)  # max_agents stays A for both calls
         rollout = _fast(name).rollout
-        small = rollout(params, obs, act, active, obs, active, policy[:, :A])
-        large = rollout(params, *big, big[0], big[2], policy)
+        small = rollout(params, obs, act, active, spawned, obs, active, spawned, policy[:, :A])
+        large = rollout(params, *big, big[0], big[2], big[3], policy)
         live = np.asarray(jnp.any(active, -1))
         close = np.allclose(np.asarray(small["value"])[live], np.asarray(large["value"])[live], atol=1e-5)
         assert close == same, name

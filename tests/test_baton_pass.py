@@ -8,6 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mapoca_jax import envs
+from mapoca_jax.algos import common, ippo
 from mapoca_jax.envs.baton_pass import BatonPassState
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
@@ -330,6 +331,42 @@ def test_pressing_with_every_slot_taken_spawns_nothing():
     assert in_court(ENV, np.asarray(s2.agent_pos[A - 1])), "the newcomer stands near the button"
     assert list(np.asarray(ts.spawned)) == [False] * (A - 1) + [True]
     assert not bool(s2.can_press[0])
+
+
+def test_a_slot_refilled_in_the_step_its_agent_left_ends_that_agents_own_return():
+    """Slot A-1's agent walks into a wall while slot 0 presses the button: the new
+    agent takes slot A-1 in the same step, active before and after it. ``spawned``
+    tells the two agents apart, so IPPO's return for the old one stops there."""
+    A = ENV.num_agents
+    pos = [[8, 4]] + [[5, 5]] * (A - 2) + [[0, 3]]
+    s = make_state(ENV, pos, can_eat=[False] * A, can_press=[True] + [False] * (A - 1), food_present=False)
+    actions = [UP] + [NOOP] * (A - 2) + [LEFT]
+    _, ts = step(ENV, s, actions)
+    assert bool(s.active[A - 1]) and bool(ts.final_active[A - 1]) and not bool(ts.done)
+    assert list(np.asarray(ts.final_spawned)) == [False] * (A - 1) + [True]
+    obs, active, mask = jitted(ENV, "observe")(s)
+    one = lambda x: jnp.asarray(x)[None, None]  # [T = 1, B = 1, ...]
+    traj = common.Trajectory(
+        obs=one(obs),
+        active=one(active),
+        spawned=one(jnp.zeros((A,), bool)),  # the agents of s have lived a while
+        action_mask=one(mask),
+        action=one(jnp.asarray(actions, jnp.int32)),
+        log_prob=one(jnp.zeros((A,))),
+        reward=one(ts.reward),
+        group_reward=one(ts.group_reward),
+        terminated=one(ts.terminated),
+        truncated=one(ts.truncated),
+        next_active=one(ts.final_active),
+        next_spawned=one(ts.final_spawned),
+        critic={},
+    )
+    term, end = ippo.agent_episode_ends(traj)
+    assert list(np.asarray(term[0, 0])) == [False] * (A - 1) + [True]
+    assert list(np.asarray(end[0, 0])) == [False] * (A - 1) + [True]
+    # read as one agent living on (no identity), the slot's return would run on
+    term, end = ippo.agent_episode_ends(traj.replace(next_spawned=jnp.zeros_like(traj.next_spawned)))
+    assert not np.any(np.asarray(term)) and not np.any(np.asarray(end))
 
 
 @pytest.mark.parametrize(

@@ -32,6 +32,7 @@ def _runner(name: str, steps: int, num_envs: int, how: str = "step"):
         return state, ts.replace(
             obs=pick(fresh_ts.obs, ts.obs),
             active=pick(fresh_ts.active, ts.active),
+            spawned=pick(fresh_ts.spawned, ts.spawned),
             action_mask=pick(fresh_ts.action_mask, ts.action_mask),
         )
 
@@ -71,6 +72,8 @@ def test_reset_and_step_shapes(name):
         assert t.obs.shape == (A, D) and t.obs.dtype == jnp.float32
         assert t.final_obs.shape == (A, D)
         assert t.active.shape == (A,) and t.active.dtype == jnp.bool_
+        for mask in (t.final_active, t.spawned, t.final_spawned):
+            assert mask.shape == (A,) and mask.dtype == jnp.bool_
         assert t.action_mask.shape == (A, U) and t.action_mask.dtype == jnp.bool_
         assert t.reward.shape == (A,) and t.reward.dtype == jnp.float32
         assert t.group_reward.shape == () and t.terminated.shape == () and t.truncated.shape == ()
@@ -97,6 +100,26 @@ def test_random_play_invariants(name, seed):
     assert np.all(np.asarray(time)[term | trunc] == 0), "a finished episode auto-resets"
     for k, v in ts.info.items():
         assert np.all(np.isfinite(np.asarray(v))), k
+
+
+@pytest.mark.parametrize("name", envs.names())
+def test_spawned_marks_every_new_agent_and_only_live_ones(name):
+    """``spawned``: a subset of ``active``, all of it at the first observation of an
+    episode (reset and auto-reset), and set wherever a slot becomes active within an
+    episode; ``final_spawned`` the same for the final observation."""
+    first, (ts, _, acted) = _rollout(name, 11, steps=300)
+    first, ts, acted = jax.device_get((first, ts, acted))
+    done = ts.terminated | ts.truncated  # [T, B]
+    np.testing.assert_array_equal(first.spawned, first.active)
+    assert not np.any(ts.spawned & ~ts.active) and not np.any(ts.final_spawned & ~ts.final_active)
+    np.testing.assert_array_equal(ts.spawned[done], ts.active[done])  # the fresh episode's first view
+    # The transition's own spawns: a slot inactive before the step and live in its
+    # true next observation is new (also at the step that ends an episode).
+    appeared = ~acted & ts.final_active
+    assert np.all(ts.final_spawned[appeared])
+    np.testing.assert_array_equal(ts.final_spawned[~done], ts.spawned[~done])
+    np.testing.assert_array_equal(ts.final_active[~done], ts.active[~done])
+    assert np.any(done), "the rollout spans an auto-reset"
 
 
 @pytest.mark.parametrize("name", envs.names())

@@ -253,6 +253,22 @@ def test_mpe_passes_the_env_api_checks():
 
 
 @needs_jaxmarl
+@pytest.mark.parametrize("case", ["SMAX_3m", "HeuristicEnemySMAX_3m", "MPE_simple_spread_v3"])
+def test_every_agent_is_spawned_at_reset_and_none_within_an_episode(case):
+    if case.startswith("MPE"):
+        run = _side_by_side("jaxmarl:MPE_simple_spread_v3", (), 60, 4, False)
+    else:
+        run = _smax_run(*SMAX_CASES[["SMAX_3m", "HeuristicEnemySMAX_3m"].index(case)])
+    _, (first, _, (ts, _, _, _, _)) = run
+    assert first.spawned.all() and first.active.all()
+    done = ts.terminated | ts.truncated
+    assert done.any() and (~done).any()
+    # a fresh episode's agents are all new; JaxMARL's units never respawn
+    np.testing.assert_array_equal(ts.spawned, np.where(done[..., None], ts.active, False))
+    assert not ts.final_spawned.any()
+
+
+@needs_jaxmarl
 def test_keyword_arguments_as_the_command_line_gives_them():
     from mapoca_jax import train
 

@@ -35,11 +35,28 @@ def test_rollout_critic_outputs_equal_the_critic_on_each_step(algo):
     per_step = jax.jit(trainer.algo.rollout)
     params = state.params["critic"]
     for t in (0, 7, 15):
-        inputs = (steps.obs, steps.action, steps.active, next_obs, steps.next_active, policy)
+        current = (steps.obs, steps.action, steps.active, steps.spawned)
+        inputs = (*current, next_obs, steps.next_active, steps.next_spawned, policy)
         want = per_step(params, *(x[t] for x in inputs))
         assert set(want) == set(traj.critic)
         for key, value in want.items():
             np.testing.assert_allclose(traj.critic[key][t], value, rtol=1e-5, atol=1e-5, err_msg=key)
+
+
+def test_rollout_records_which_agents_are_new():
+    """``Trajectory.spawned`` is the TimeStep's for the observation acted on (all of
+    the live agents after a reset), ``next_spawned`` the step's own spawns."""
+    config = TrainConfig(env="baton_pass", env_kwargs=(("max_steps", 6),), **TINY)
+    trainer = make_trainer(config)
+    state = trainer.init(jax.random.PRNGKey(2), config.hparams())
+    _, traj, _ = jax.jit(trainer.rollout)(state)
+    traj = jax.device_get(traj)
+    np.testing.assert_array_equal(traj.spawned[0], traj.active[0])  # the first observation is a reset's
+    done = traj.terminated[:-1] | traj.truncated[:-1]  # [T - 1, B]
+    assert done.any() and (~done).any()
+    np.testing.assert_array_equal(traj.spawned[1:][done], traj.active[1:][done])
+    np.testing.assert_array_equal(traj.spawned[1:][~done], traj.next_spawned[:-1][~done])
+    assert not np.any(traj.spawned & ~traj.active) and not np.any(traj.next_spawned & ~traj.next_active)
 
 
 def test_minibatch_shuffle_is_a_uniform_permutation():

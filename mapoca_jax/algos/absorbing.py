@@ -3,14 +3,18 @@
 The same POCA critic, targets and losses as :mod:`mapoca`, but the critic is fed
 a fixed-size input in which every slot is present and nothing is masked. A dead or
 absent slot ``i`` enters as the absorbing state (zero observation plus a "dead"
-flag) with the no-op action 0::
+flag) with the no-op action 0; a live slot carries a "new agent" flag
+``n^i_t = spawned[t, i]`` (its agent was created by the step that led to t, or by
+the reset), so that a slot refilled in the step its agent left does not read as
+that agent living on::
 
-    x^i_t = [o^i_t, 0]  if active[t, i]  else  [0, ..., 0, 1]
+    x^i_t = [o^i_t, 0, n^i_t]  if active[t, i]  else  [0, ..., 0, 1, 0]
     V_t   = V({x^i_t : all i})                       (mask all true)
     b^j_t = b({x^j_t} + {(x^i_t, a^i_t) : i != j})   (a^i_t = 0 for dead i)
 
 Everything else is MA-POCA's: the group lambda-return ``G_t`` bootstrapped from
-``V`` of the true next observation (also in absorbing form), the advantage
+``V`` of the true next observation (also in absorbing form, with the flags of the
+agents step t created), the advantage
 ``A^j_t = G_t - b^j_t`` for live ``(t, j)`` and::
 
     L_critic = vf_coef * (mean_t (G_t - V_t)^2 + 0.5 * mean_{t,j live} (G_t - b^j_t)^2)
@@ -28,33 +32,45 @@ from mapoca_jax.algos import common, mapoca
 from mapoca_jax.networks import POCACritic, absorbing_state
 
 
-def absorbing_inputs(obs, actions, active):
-    """``(obs [..., A, D], actions [..., A], active [..., A])`` -> the critic's
-    unmasked view ``(x [..., A, D + 1], actions with 0 in dead slots, all-true mask)``."""
-    return absorbing_state(obs, active), jnp.where(active, actions, 0), jnp.ones_like(active)
+def absorbing_inputs(obs, actions, active, spawned):
+    """``(obs [..., A, D], actions [..., A], active [..., A], spawned [..., A])`` ->
+    the critic's unmasked view ``(x [..., A, D + 2], actions with 0 in dead slots,
+    all-true mask)``."""
+    return absorbing_state(obs, active, spawned), jnp.where(active, actions, 0), jnp.ones_like(active)
 
 
-def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int) -> common.Algorithm:
-    inner = mapoca.make(num_actions, max_agents, hidden, layers, heads)
+def make(
+    num_actions: int, max_agents: int, hidden: int, layers: int, heads: int, init: str = "default"
+) -> common.Algorithm:
+    inner = mapoca.make(num_actions, max_agents, hidden, layers, heads, init)
     critic = POCACritic(
-        num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads
+        num_actions=num_actions,
+        max_agents=max_agents,
+        hidden=hidden,
+        layers=layers,
+        heads=heads,
+        init_scheme=init,
     )
 
     def init(key, obs, actions, active):
-        return inner.init(key, *absorbing_inputs(obs, actions, active))
+        # shapes only; ``spawned = active`` as at a reset
+        return inner.init(key, *absorbing_inputs(obs, actions, active, active))
 
-    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy):
         """MA-POCA's rollout on the absorbing inputs: value, baseline, next_value."""
-        x, a, every = absorbing_inputs(obs, actions, active)
-        next_x, _, next_every = absorbing_inputs(next_obs, actions, next_active)
-        return inner.rollout(params, x, a, every, next_x, next_every)
+        x, a, every = absorbing_inputs(obs, actions, active, spawned)
+        next_x, _, next_every = absorbing_inputs(next_obs, actions, next_active, next_spawned)
+        # the "new agent" flags are in x; MA-POCA's own rollout reads no spawned masks
+        return inner.rollout(params, x, a, every, None, next_x, next_every, None)
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):
         tgt, advantage, _ = inner.targets(traj, hp)  # reads only rewards, episode ends and the critic outputs
         return tgt, advantage, params
 
     def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
-        value, baseline = critic.apply(params, *absorbing_inputs(batch.obs, batch.action, batch.active))
+        value, baseline = critic.apply(
+            params, *absorbing_inputs(batch.obs, batch.action, batch.active, batch.spawned)
+        )
         G = tgt["group_return"]
         value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
         baseline_loss = common.masked_mean(jnp.square(G[..., None] - baseline), batch.active)

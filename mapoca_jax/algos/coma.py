@@ -6,9 +6,11 @@ update and every hyperparameter are the ones MA-POCA uses, so that the compariso
 isolates the critic.
 
 Fixed-size input: every slot is present, a dead or absent one as the absorbing
-state (zero observation plus a "dead" flag) with the no-op action 0::
+state (zero observation plus a "dead" flag) with the no-op action 0, a live one
+with a "new agent" flag ``n^i_t = spawned[t, i]`` (created by the step that led to
+t, or by the reset: a slot refilled in the step its agent left is a new agent)::
 
-    x^i_t = [o^i_t, 0] if active[t, i] else [0, ..., 0, 1],    s_t = [x^1_t, ..., x^A_t]
+    x^i_t = [o^i_t, 0, n^i_t] if active[t, i] else [0, ..., 0, 1, 0],    s_t = [x^1_t, ..., x^A_t]
 
 Q critic: for agent ``j`` one pass gives the value of every own action ``a'``
 with the other agents' actions fixed::
@@ -23,7 +25,8 @@ policy's probabilities (both constants for the actor)::
 
 Returns: the group lambda-return of :mod:`mapoca`,
 ``G_t = r_t + gamma [(1 - lambda) V(s_{t+1}) + lambda G_{t+1}]``, bootstrapped
-from a state value ``V(s)`` on the same absorbing input (a Q critic alone cannot
+from a state value ``V(s)`` on the same absorbing input (``s_{t+1}`` with the
+flags of the agents step t created; a Q critic alone cannot
 bootstrap a truncated episode or a segment's end: the next actions are not
 taken). ``G_t`` is a lambda-return estimate of both ``V(s_t)`` and of the joint
 ``Q(s_t, a_t)``, so both regress on it::
@@ -41,22 +44,25 @@ import jax
 import jax.numpy as jnp
 
 from mapoca_jax.algos import common
-from mapoca_jax.networks import MLP, Dense, ValueMLP, absorbing_state, flatten_agents
+from mapoca_jax.networks import MLP, Dense, ValueMLP, absorbing_state, flatten_agents, layer_init
 
 
 class COMACritic(nn.Module):
-    """``obs [..., A, D]``, ``actions [..., A]``, ``active [..., A]`` ->
-    ``Q [..., A, U]`` (row ``j``: agent j's actions, the others' fixed)."""
+    """``obs [..., A, D]``, ``actions [..., A]``, ``active [..., A]``, ``spawned [..., A]``
+    -> ``Q [..., A, U]`` (row ``j``: agent j's actions, the others' fixed)."""
 
     num_actions: int
     hidden: int = 64
     layers: int = 2
+    init_scheme: str = "default"  # networks.INITS
 
     @nn.compact
-    def __call__(self, obs: jax.Array, actions: jax.Array, active: jax.Array) -> jax.Array:
+    def __call__(
+        self, obs: jax.Array, actions: jax.Array, active: jax.Array, spawned: jax.Array
+    ) -> jax.Array:
         A, U = obs.shape[-2], self.num_actions
         lead = obs.shape[:-2]
-        state = flatten_agents(absorbing_state(obs, active))  # [..., A (D + 1)]
+        state = flatten_agents(absorbing_state(obs, active, spawned))  # [..., A (D + 2)]
         joint = jax.nn.one_hot(jnp.where(active, actions, 0), U, dtype=obs.dtype)  # [..., A, U]
         eye = jnp.eye(A, dtype=bool)
         others = jnp.where(eye[:, :, None], 0.0, joint[..., None, :, :])  # [..., A (j), A (i), U]
@@ -69,7 +75,8 @@ class COMACritic(nn.Module):
             ],
             axis=-1,
         )
-        return Dense(U)(MLP([self.hidden] * self.layers)(features))
+        x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(features)
+        return Dense(U, kernel_init=layer_init(self.init_scheme, "value"))(x)
 
 
 def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
@@ -77,29 +84,33 @@ def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
     return jnp.sum(policy * q, axis=-1)
 
 
-def make(num_actions: int, hidden: int, layers: int) -> common.Algorithm:
-    q_critic = COMACritic(num_actions=num_actions, hidden=hidden, layers=layers)
-    v_critic = ValueMLP(hidden=hidden, layers=layers)
+def make(num_actions: int, hidden: int, layers: int, init: str = "default") -> common.Algorithm:
+    q_critic = COMACritic(num_actions=num_actions, hidden=hidden, layers=layers, init_scheme=init)
+    v_critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
 
-    def state(obs, active):
-        return flatten_agents(absorbing_state(obs, active))
+    def state(obs, active, spawned):
+        return flatten_agents(absorbing_state(obs, active, spawned))
 
-    def q_taken(params, obs, actions, active):
-        q = q_critic.apply(params["q"], obs, actions, active)  # [..., A, U]
+    def q_taken(params, obs, actions, active, spawned):
+        q = q_critic.apply(params["q"], obs, actions, active, spawned)  # [..., A, U]
         return q, jnp.take_along_axis(q, actions[..., None], axis=-1)[..., 0]
 
     def init(key, obs, actions, active):
         kq, kv = jax.random.split(key)
-        return {"q": q_critic.init(kq, obs, actions, active), "v": v_critic.init(kv, state(obs, active))}
+        spawned = active  # shapes only; as at a reset
+        return {
+            "q": q_critic.init(kq, obs, actions, active, spawned),
+            "v": v_critic.init(kv, state(obs, active, spawned)),
+        }
 
-    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy):
         """``[B, ...]`` -> q_taken and baseline ``[B, A]``, value and next_value ``[B]``."""
-        q, taken = q_taken(params, obs, actions, active)
+        q, taken = q_taken(params, obs, actions, active, spawned)
         return {
             "q_taken": taken,
             "baseline": counterfactual_baseline(q, policy),
-            "value": v_critic.apply(params["v"], state(obs, active)),
-            "next_value": v_critic.apply(params["v"], state(next_obs, next_active)),
+            "value": v_critic.apply(params["v"], state(obs, active, spawned)),
+            "next_value": v_critic.apply(params["v"], state(next_obs, next_active, next_spawned)),
         }
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):
@@ -108,8 +119,8 @@ def make(num_actions: int, hidden: int, layers: int) -> common.Algorithm:
         return {"group_return": group_return}, advantage, params
 
     def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
-        _, taken = q_taken(params, batch.obs, batch.action, batch.active)  # [M, A]
-        value = v_critic.apply(params["v"], state(batch.obs, batch.active))  # [M]
+        _, taken = q_taken(params, batch.obs, batch.action, batch.active, batch.spawned)  # [M, A]
+        value = v_critic.apply(params["v"], state(batch.obs, batch.active, batch.spawned))  # [M]
         G = tgt["group_return"]
         value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
         q_loss = common.masked_mean(jnp.square(G[..., None] - taken), batch.active)

@@ -32,17 +32,22 @@ class HParams:
 class Trajectory:
     """One rollout segment, ``[T, B, ...]``.
 
-    ``obs``, ``active``, ``action_mask``: what the agents saw when acting at t.
+    ``obs``, ``active``, ``action_mask``: what the agents saw when acting at t;
+    ``spawned [T, B, A]``: which of them are new in that observation (created by
+    the step that produced it, or by the episode's reset; implies ``active``).
     ``action``, ``log_prob``: what they did (zero for inactive slots).
     ``reward [T, B, A]`` individual rewards, ``group_reward [T, B]``.
     ``terminated``, ``truncated [T, B]``: how the episode ended at t, if it did.
     ``next_active [T, B, A]``: who was live in the true next observation (the final
-    one of an episode that ended at t).
+    one of an episode that ended at t); ``next_spawned [T, B, A]``: which of them
+    step t created (a slot live at t and t + 1 holds another agent at t + 1 where
+    this is set: the agent of t left and a new one took its place).
     ``critic``: what the algorithm's critic computed during the rollout, with the
     parameters that collected the data (e.g. baselines, bootstrap values)."""
 
     obs: jax.Array
     active: jax.Array
+    spawned: jax.Array
     action_mask: jax.Array
     action: jax.Array
     log_prob: jax.Array
@@ -51,6 +56,7 @@ class Trajectory:
     terminated: jax.Array
     truncated: jax.Array
     next_active: jax.Array
+    next_spawned: jax.Array
     critic: dict[str, jax.Array]
 
     @property
@@ -166,10 +172,14 @@ class Algorithm(NamedTuple):
     """What an algorithm supplies to the shared trainer (all pure functions).
 
     ``init(key, obs [A, D], actions [A], active [A]) -> critic_params``
-    ``rollout(critic_params, obs, actions, active, next_obs, next_active, policy) -> dict``
-        evaluated once per rollout step on ``[B, ...]`` batches with the parameters
-        that act; ``policy [B, A, U]`` holds the acting policy's action
-        probabilities (COMA's baseline needs them). Becomes ``Trajectory.critic``.
+    ``rollout(critic_params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy)
+    -> dict``
+        evaluated on ``[..., B, ...]`` batches (the trainer passes a whole segment,
+        ``[T, B, ...]``) with the parameters that act; ``spawned`` and
+        ``next_spawned`` are the trajectory's (the new agents of the current and of
+        the true next observation); ``policy [..., B, A, U]`` holds the acting
+        policy's action probabilities (COMA's baseline needs them). Becomes
+        ``Trajectory.critic``.
     ``targets(traj, hparams, critic_params) -> (targets dict, advantage [T, B, A], critic_params)``
         returns/targets for the critic loss and the per-agent advantage before
         normalisation; the critic parameters come back with any statistics that

@@ -3,10 +3,12 @@
 Every agent slot ``j`` is its own learner with a value ``V(o^j)`` (parameters shared
 by all agents, as the actor's are) and its own return. An agent receives the team
 reward ``r_t = group_reward_t + sum_i reward_t^i`` at every step at which it acts;
-its episode ends when the group's does or when it dies, so it gets no posthumous
-credit::
+its episode ends when the group's does or when it leaves its slot, so it gets no
+posthumous credit. It has left where its slot is empty in the true next
+observation, or holds an agent that step t created (the slot was vacated and
+refilled within the step: ``next_spawned``)::
 
-    died^j_t  = active[t, j] and not next_active[t, j]   (the true next observation)
+    died^j_t  = active[t, j] and not (next_active[t, j] and not next_spawned[t, j])
     term^j_t  = terminated_t or died^j_t                 (bootstrap 0)
     end^j_t   = terminated_t or truncated_t or died^j_t
     G^j_t     = r_t + gamma [(1 - lambda) V(o^j_{t+1}) + lambda G^j_{t+1}]
@@ -14,10 +16,9 @@ credit::
 with the bracket 0 where ``term^j_t`` and ``V`` of the agent's final observation
 where it was truncated alive or the segment ends (``common.lambda_returns`` on
 ``[T, B, A]``). An agent that appears in a slot mid-episode starts its own return
-there: the recursion never reads the inactive entries before it. The entries of
-inactive slots are computed but masked everywhere. (A slot vacated and refilled
-within one step looks like one agent living on; the environment API cannot tell
-the two apart.)
+there: the recursion never reads the entries before it, which are inactive or,
+for a slot refilled within a step, end the previous agent's return. The entries
+of inactive slots are computed but masked everywhere.
 
 Advantage and loss, over live ``(t, j)``::
 
@@ -35,20 +36,22 @@ from mapoca_jax.networks import ValueMLP
 
 def agent_episode_ends(traj: common.Trajectory) -> tuple:
     """``(term, end) [T, B, A]``: where each agent's own return stops (see above)."""
-    died = traj.active & ~traj.next_active
+    stays = traj.next_active & ~traj.next_spawned  # the same agent holds the slot at t + 1
+    died = traj.active & ~stays
     term = traj.terminated[..., None] | died
     end = traj.done[..., None] | died
     return term, end
 
 
-def make(hidden: int, layers: int) -> common.Algorithm:
-    critic = ValueMLP(hidden=hidden, layers=layers)
+def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
+    critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
 
     def init(key, obs, actions, active):
         return critic.init(key, obs)
 
-    def rollout(params, obs, actions, active, next_obs, next_active, policy):
-        """``[B, ...]`` -> value and next_value ``[B, A]`` (one per slot)."""
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy):
+        """``[B, ...]`` -> value and next_value ``[B, A]`` (one per slot; the next
+        value of an agent that left is never read)."""
         return {"value": critic.apply(params, obs), "next_value": critic.apply(params, next_obs)}
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):

@@ -16,6 +16,11 @@ Posthumous credit: an agent that died at ``t_d`` is absent from every set after
 ``t_d``, yet its advantage at ``t < t_d`` uses ``G_t``, which carries the group's
 rewards earned after its death.
 
+Agent identity (``Trajectory.spawned`` / ``next_spawned``) is not used: the critic
+sees each step's set of live agents afresh and every agent's target is the group
+return, so whether a slot's agent is new or the one of the step before changes
+neither.
+
 Critic loss (no value clipping: ML-Agents' value clipping is a no-op, its baseline
 clipping is dropped here too, deliberately, so both targets are plain regressions)::
 
@@ -32,17 +37,24 @@ from mapoca_jax.algos import common
 from mapoca_jax.networks import POCACritic
 
 
-def make(num_actions: int, max_agents: int, hidden: int, layers: int, heads: int) -> common.Algorithm:
+def make(
+    num_actions: int, max_agents: int, hidden: int, layers: int, heads: int, init: str = "default"
+) -> common.Algorithm:
     critic = POCACritic(
-        num_actions=num_actions, max_agents=max_agents, hidden=hidden, layers=layers, heads=heads
+        num_actions=num_actions,
+        max_agents=max_agents,
+        hidden=hidden,
+        layers=layers,
+        heads=heads,
+        init_scheme=init,
     )
 
     def init(key, obs, actions, active):
         return critic.init(key, obs, actions, active)
 
-    def rollout(params, obs, actions, active, next_obs, next_active, policy=None):
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy=None):
         """``[B, ...]`` -> value ``[B]``, baseline ``[B, A]``, next_value ``[B]``
-        (the acting policy is not needed)."""
+        (neither the spawned masks nor the acting policy are needed)."""
         value, baseline = critic.apply(params, obs, actions, active)
         next_value = critic.apply(params, next_obs, next_active, method=POCACritic.value)
         return {"value": value, "baseline": baseline, "next_value": next_value}

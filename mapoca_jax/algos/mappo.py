@@ -1,15 +1,19 @@
 """MAPPO: a centralised value on the concatenated absorbing-state observations.
 
 No task here offers a global state, so the value's input is every slot's
-observation in absorbing form, concatenated (MAPPO's choice for MPE)::
+observation in absorbing form, concatenated (MAPPO's choice for MPE), a live slot
+with a "new agent" flag ``n^i_t = spawned[t, i]`` (its agent was created by the step
+that led to t, or by the reset; a slot refilled in the step its agent left reads
+as a new agent)::
 
-    s_t = [x^1_t, ..., x^A_t],   x^i_t = [o^i_t, 0] if active[t, i] else [0, ..., 0, 1]
+    s_t = [x^1_t, ..., x^A_t],   x^i_t = [o^i_t, 0, n^i_t] if active[t, i] else [0, ..., 0, 1, 0]
 
 A dead agent's policy terms are masked out by the trainer ("death masking": the
 policy loss, entropy and advantage normalisation run over live ``(t, j)`` only);
 its slot stays in ``s_t`` as the absorbing state. All agents share the team
 reward and so one value; with the group lambda-return of :mod:`mapoca`,
-``G_t = r_t + gamma [(1 - lambda) V(s_{t+1}) + lambda G_{t+1}]`` (bracket 0 where
+``G_t = r_t + gamma [(1 - lambda) V(s_{t+1}) + lambda G_{t+1}]`` (``s_{t+1}`` with
+the flags of the agents step t created; bracket 0 where
 the group terminated, ``V`` of the true final observation where it was truncated
 or the segment ends), the advantage of every live agent is ``A^j_t = G_t - V(s_t)``
 (GAE(lambda)).
@@ -44,9 +48,9 @@ VALUE_NORM_BETA = 0.99
 MIN_VARIANCE = 1e-2
 
 
-def central_state(obs: jax.Array, active: jax.Array) -> jax.Array:
-    """``[..., A, D]``, ``[..., A]`` -> ``s [..., A * (D + 1)]``."""
-    return flatten_agents(absorbing_state(obs, active))
+def central_state(obs: jax.Array, active: jax.Array, spawned: jax.Array) -> jax.Array:
+    """``obs [..., A, D]``, ``active, spawned [..., A]`` -> ``s [..., A * (D + 2)]``."""
+    return flatten_agents(absorbing_state(obs, active, spawned))
 
 
 def value_norm_init() -> dict[str, jax.Array]:
@@ -73,20 +77,24 @@ def value_norm_update(vn, x: jax.Array, mask: jax.Array, beta: float = VALUE_NOR
     }
 
 
-def make(hidden: int, layers: int) -> common.Algorithm:
-    critic = ValueMLP(hidden=hidden, layers=layers)
+def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
+    critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
 
-    def value(params, obs, active):
+    def value(params, obs, active, spawned):
         """The value in return units, ``[...]``."""
         mu, sigma = value_norm_stats(params["value_norm"])
-        return mu + sigma * critic.apply(params["net"], central_state(obs, active))
+        return mu + sigma * critic.apply(params["net"], central_state(obs, active, spawned))
 
     def init(key, obs, actions, active):
-        return {"net": critic.init(key, central_state(obs, active)), "value_norm": value_norm_init()}
+        # shapes only; ``spawned = active`` as at a reset
+        return {"net": critic.init(key, central_state(obs, active, active)), "value_norm": value_norm_init()}
 
-    def rollout(params, obs, actions, active, next_obs, next_active, policy):
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy):
         """``[B, ...]`` -> value and next_value ``[B]`` (return units)."""
-        return {"value": value(params, obs, active), "next_value": value(params, next_obs, next_active)}
+        return {
+            "value": value(params, obs, active, spawned),
+            "next_value": value(params, next_obs, next_active, next_spawned),
+        }
 
     def targets(traj: common.Trajectory, hp: common.HParams, params):
         group_return = common.group_return(traj, hp)  # [T, B]
@@ -97,7 +105,7 @@ def make(hidden: int, layers: int) -> common.Algorithm:
 
     def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
         mu, sigma = value_norm_stats(jax.lax.stop_gradient(params["value_norm"]))
-        v = critic.apply(params["net"], central_state(batch.obs, batch.active))  # [M]
+        v = critic.apply(params["net"], central_state(batch.obs, batch.active, batch.spawned))  # [M]
         target = (tgt["group_return"] - mu) / sigma
         value_loss = common.masked_mean(jnp.square(target - v), jnp.any(batch.active, axis=-1))
         return hp.vf_coef * value_loss, {"value_loss": value_loss}

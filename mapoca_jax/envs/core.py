@@ -7,21 +7,31 @@ exit) or appear in one (spawn) at any step. An inactive slot has an all-zero
 observation, an all-false action mask, zero individual reward, and its action is
 ignored by the world.
 
+Agent identity: ``spawned [A]`` marks the slots whose agent was created by the
+step (or by the reset) that produced the observation. A slot is one agent's from
+the step it is spawned until the first step at which it is inactive or spawned
+again; so a slot that an agent leaves and a new one fills within the same step
+is active before and after it and spawned after it. Every slot that becomes
+active is spawned, and at the first observation of an episode ``spawned ==
+active``.
+
     state, ts = env.reset(key)
     state, ts = env.step(key, state, actions)      # actions: int32 [A]
 
 ``step`` auto-resets: when an episode ends (``ts.terminated | ts.truncated``) the
-returned state and ``ts.obs`` / ``ts.active`` / ``ts.action_mask`` already belong
-to a fresh episode, while ``ts.final_obs`` / ``ts.final_active`` hold the true last
-observation of the episode that ended, so a learner can bootstrap a truncated
-episode from it. When no episode ends, ``final_obs`` equals ``obs``.
+returned state and ``ts.obs`` / ``ts.active`` / ``ts.spawned`` / ``ts.action_mask``
+already belong to a fresh episode, while ``ts.final_obs`` / ``ts.final_active`` /
+``ts.final_spawned`` hold the true last observation of the episode that ended, so
+a learner can bootstrap a truncated episode from it. When no episode ends,
+``final_obs`` equals ``obs`` (and the other two likewise).
 ``env.step_batch(key, states, actions)`` steps a batch of environments the same
 way, drawing fresh episodes only at steps where one ended (what the trainer uses).
 
 A task subclasses :class:`Env` and writes three functions of its own state:
 ``_reset(key) -> state``, ``_transition(key, state, actions) -> Transition`` and
-``_observe(state) -> (obs, active, action_mask)``. Its parameters are a frozen
-dataclass validated by :func:`make`.
+``_observe(state) -> (obs, active, action_mask)``. A task in which agents appear
+mid-episode reports them in ``Transition.spawned``; the rest leave it unset (no
+agent created). Its parameters are a frozen dataclass validated by :func:`make`.
 """
 
 from __future__ import annotations
@@ -45,13 +55,17 @@ class TimeStep:
     obs ``[A, D] f32``, active ``[A] bool``, action_mask ``[A, U] bool``,
     reward ``[A] f32`` (individual rewards of the agents that acted),
     group_reward ``[] f32``, terminated ``[] bool``, truncated ``[] bool``,
-    final_obs ``[A, D] f32`` and final_active ``[A] bool`` (the episode's true last
-    observation when it ended at this step, else equal to obs/active) and
-    info, a dict of scalar arrays (e.g. ``success``).
+    spawned ``[A] bool`` (slot i's agent in ``obs`` is new: created by this step,
+    or by the reset that started the episode ``obs`` belongs to; implies active),
+    final_obs ``[A, D] f32``, final_active ``[A] bool`` and final_spawned ``[A]
+    bool`` (the episode's true last observation when it ended at this step, with
+    the agents this step created, else equal to obs/active/spawned) and info, a
+    dict of scalar arrays (e.g. ``success``).
     """
 
     obs: jax.Array
     active: jax.Array
+    spawned: jax.Array
     action_mask: jax.Array
     reward: jax.Array
     group_reward: jax.Array
@@ -59,6 +73,7 @@ class TimeStep:
     truncated: jax.Array
     final_obs: jax.Array
     final_active: jax.Array
+    final_spawned: jax.Array
     info: dict[str, jax.Array]
 
     @property
@@ -77,6 +92,9 @@ class Transition:
     terminated: jax.Array  # [] bool: the episode reached a terminal state
     truncated: jax.Array  # [] bool: a task-specific cap (the time limit is added by Env)
     info: dict[str, jax.Array]
+    # [A] bool: the slots that received a new agent at this step (None: none did).
+    # A task where agents appear must set it; Env keeps only the active slots.
+    spawned: jax.Array | None = None
 
 
 class Env:
@@ -115,13 +133,15 @@ class Env:
         return int(self.params.max_steps)
 
     def reset(self, key: jax.Array) -> tuple[Any, TimeStep]:
-        """Start an episode: ``(state, ts)`` with zero rewards and no episode end."""
+        """Start an episode: ``(state, ts)`` with zero rewards and no episode end;
+        every live agent is new (``spawned == active``)."""
         state = self._reset(key)
         obs, active, mask = self._observe_masked(state)
         A = self.num_agents
         ts = TimeStep(
             obs=obs,
             active=active,
+            spawned=active,
             action_mask=mask,
             reward=jnp.zeros((A,), jnp.float32),
             group_reward=jnp.zeros((), jnp.float32),
@@ -129,6 +149,7 @@ class Env:
             truncated=jnp.zeros((), bool),
             final_obs=obs,
             final_active=active,
+            final_spawned=active,
             info={k: jnp.zeros((), jnp.float32) for k in self.info_keys},
         )
         return state, ts
@@ -163,15 +184,18 @@ class Env:
 
     def step_no_reset(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
         """One step without the auto-reset: the state and observation stay those of
-        the episode, also when it ends (``ts.obs == ts.final_obs``)."""
+        the episode, also when it ends (``ts.obs == ts.final_obs``, ``ts.spawned ==
+        ts.final_spawned``: the agents this step created)."""
         actions = jnp.asarray(actions, jnp.int32)
         tr = self._transition(key, state, actions)
         terminated = jnp.asarray(tr.terminated, bool)
         truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= self.max_steps)) & ~terminated
         obs, active, mask = self._observe_masked(tr.state)
+        spawned = jnp.zeros_like(active) if tr.spawned is None else jnp.asarray(tr.spawned, bool) & active
         ts = TimeStep(
             obs=obs,
             active=active,
+            spawned=spawned,
             action_mask=mask,
             reward=jnp.asarray(tr.reward, jnp.float32),
             group_reward=jnp.asarray(tr.group_reward, jnp.float32),
@@ -179,6 +203,7 @@ class Env:
             truncated=truncated,
             final_obs=obs,
             final_active=active,
+            final_spawned=spawned,
             info={k: jnp.asarray(tr.info[k], jnp.float32) for k in self.info_keys},
         )
         return tr.state, ts
@@ -228,12 +253,16 @@ def split_keys(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
 def _restart_where(done: jax.Array, fresh: Any, fresh_view: tuple, state: Any, ts: TimeStep):
     """Auto-reset: where ``done`` (a scalar, or ``[B]`` for a batch) the fresh
     episode's state and first ``(obs, active, action_mask)`` replace the ended
-    one's; ``ts.final_obs`` / ``final_active`` keep the episode's true last view."""
+    one's, its live agents all new (``spawned = active``); ``ts.final_obs`` /
+    ``final_active`` / ``final_spawned`` keep the episode's true last view."""
     pick = lambda f, s: jnp.where(done.reshape(done.shape + (1,) * (s.ndim - done.ndim)), f, s)
     obs, active, mask = fresh_view
     state = jax.tree.map(pick, fresh, state)
     return state, ts.replace(
-        obs=pick(obs, ts.obs), active=pick(active, ts.active), action_mask=pick(mask, ts.action_mask)
+        obs=pick(obs, ts.obs),
+        active=pick(active, ts.active),
+        spawned=pick(active, ts.spawned),
+        action_mask=pick(mask, ts.action_mask),
     )
 
 
