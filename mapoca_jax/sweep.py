@@ -31,7 +31,7 @@ import math
 import os
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from typing import Any
 
 import jax
@@ -45,11 +45,14 @@ from mapoca_jax.plot import config_label
 from mapoca_jax.stats import mean_and_halfwidth, tail_mean
 from mapoca_jax.train import (
     TrainConfig,
+    _explicit_flags,
+    _parse_env_kwargs,
     _Parser,
     build_parser,
     config_from_args,
     enable_compile_cache,
     make_trainer,
+    preset_fields,
     summarize,
 )
 
@@ -271,9 +274,13 @@ def build_sweep_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def sweep_configs(args: argparse.Namespace) -> tuple[list[TrainConfig], dict[str, list[float]], list[int]]:
+def sweep_configs(
+    args: argparse.Namespace, given: Collection[str] = ()
+) -> tuple[list[TrainConfig], dict[str, list[float]], list[int]]:
     """(one base config per algorithm, the grid, the seeds) from parsed flags;
-    ``ValueError`` if any member of the grid is not a valid run."""
+    ``ValueError`` if any member of the grid is not a valid run. ``--preset``
+    fills in every field, hyperparameter lists included, whose flag is not in
+    ``given`` (the destinations of the flags given, as for a single run)."""
     parser = build_sweep_parser()
     for action in parser._actions:
         if action.help == argparse.SUPPRESS and action.dest != "help":
@@ -285,14 +292,21 @@ def sweep_configs(args: argparse.Namespace) -> tuple[list[TrainConfig], dict[str
         raise ValueError(f"--batch must be >= 0, got {args.batch}")
     if len(set(args.algo)) != len(args.algo):
         raise ValueError(f"--algo lists an algorithm twice: {' '.join(args.algo)}")
-    grid = {name: list(getattr(args, name)) for name in HPARAM_NAMES}
+    steps = args.num_steps if "num_steps" in given else None
+    fills = preset_fields(args.preset, args.env, _parse_env_kwargs(args.env_kw), steps)
+    grid = {
+        name: [fills[name]] if name in fills and name not in given else list(getattr(args, name))
+        for name in HPARAM_NAMES
+    }
     for name, values in grid.items():
         if len(set(values)) != len(values):
             raise ValueError(f"{_FLAGS[name][0]} lists a value twice: {' '.join(f'{v:g}' for v in values)}")
     bases = []
     for algo in args.algo:
         first = {name: values[0] for name, values in grid.items()}
-        base = config_from_args(argparse.Namespace(**{**vars(args), **first, "algo": algo}))
+        base = config_from_args(
+            argparse.Namespace(**{**vars(args), **first, "algo": algo}), {*given, *HPARAM_NAMES}
+        )
         for member in grid_members(grid):
             dataclasses.replace(base, **member, devices=1).validate()
         if distributed.device_count(base.devices) > jax.device_count():
@@ -446,7 +460,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_sweep_parser()
     args = parser.parse_args(argv)
     try:
-        bases, grid, seeds = sweep_configs(args)
+        bases, grid, seeds = sweep_configs(args, _explicit_flags(parser, argv))
     except ValueError as err:
         parser.exit(2, f"{parser.prog}: error: {err}\n")
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")

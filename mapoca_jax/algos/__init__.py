@@ -15,13 +15,15 @@ from typing import Any
 from mapoca_jax.algos import absorbing, coma, common, ippo, mapoca, mappo
 
 _MAKERS = {
-    "mapoca": lambda env, c: mapoca.make(env.num_actions, env.num_agents, c.hidden, c.layers, c.heads),
-    "mapoca_absorbing": lambda env, c: absorbing.make(
-        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads
+    "mapoca": lambda env, c: mapoca.make(
+        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads, c.init
     ),
-    "coma": lambda env, c: coma.make(env.num_actions, c.hidden, c.layers),
-    "ippo": lambda env, c: ippo.make(c.hidden, c.layers),
-    "mappo": lambda env, c: mappo.make(c.hidden, c.layers),
+    "mapoca_absorbing": lambda env, c: absorbing.make(
+        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads, c.init
+    ),
+    "coma": lambda env, c: coma.make(env.num_actions, c.hidden, c.layers, c.init),
+    "ippo": lambda env, c: ippo.make(c.hidden, c.layers, c.init),
+    "mappo": lambda env, c: mappo.make(c.hidden, c.layers, c.init),
 }
 
 
