@@ -32,11 +32,41 @@ Rules, in the order applied within one step
 
 Variants
     ``dungeon_escape``: 3 agents, 1 dragon, speed ``U(0.2, 0.5)`` (at most half the
-    agents' speed, so that nearly every episode can be won).
+    agents' speed, so that nearly every episode can be won), ``max_steps`` 50.
     ``dungeon_escape_hard``: the paper's hard version, 5 agents and 3 dragons of
-    fixed speed 0.4 (the paper's 3 on the U(1, 7) scale); dragon 0 carries the key
-    to the portal, dragons 1 and 2 chase the nearest live agent; any dragon
-    contact kills the agent; arena 9 x 9.
+    fixed speed 0.1; dragon 0 carries the key to the portal, dragons 1 and 2 chase
+    the nearest live agent; any dragon contact kills the agent; arena 9 x 9;
+    ``max_steps`` 300.
+
+Scaling of the hard variant
+    In the original all three dragons walk at 3 units/s, while an agent's run is a
+    velocity change of 3 every 0.02 s physics step under drag 4, a top speed of
+    about 3 (1 - 0.08) / 0.08 = 34.5 units/s: the agents are some ten times
+    faster. Here an agent moves one cell per step and a dragon one cell with
+    probability 0.1 per step, a tenth of the agents' speed on average (the rule and
+    the random draws are those of the easy variant; only the speed differs). With
+    the agents this much faster, the key dragon needs some 40 to 90 steps to reach
+    the portal from its spawn, a chaser is easy to keep away from, and an agent
+    that dies to a chaser or on the way to the key can be followed by another: a
+    relay of sacrifices fits in an episode. The original's time limit is 15000
+    physics steps (3000 decisions), far longer than any of this takes; the 300
+    steps here are long enough that the limit ended none of the episodes measured
+    below. At a dragon speed of 0.4 and 80 steps a random policy killed the key
+    dragon in 3.0% of the episodes, which lasted 15 steps on average, and never
+    won; the scripted policy below won 72%.
+
+Reference figures (hard variant, defaults; :func:`episode_outcomes` over 2048
+episodes, ``jax.random.key(0)``)
+    uniformly random actions: success 0.6%, the key dragon killed in 28.7% of the
+    episodes, mean length 52.7 steps (at most 189);
+    :meth:`DungeonEscape.scripted_actions` (full state; one agent rushes the key
+    dragon, the nearest other one fetches the key, the holder walks to the door,
+    all on the cheapest paths around the chasers): success 97.7%, mean length
+    20.5 steps (at most 88); nearly all its failures are holders caught by a
+    chaser next to the key.
+    MA-POCA with the trainer's defaults (``python -m mapoca_jax.train --env
+    dungeon_escape_hard --total-steps 1000000 --seed 0``) passes a success rate
+    of 0.5 at 0.28M steps and ends at 0.75 (mean of the last 5% of updates).
 
 Observation of agent ``i`` (all egocentric; ``R = view_radius``; an entity is
 visible when its Chebyshev distance is at most ``R``; invisible entries are 0)
@@ -58,7 +88,8 @@ original's 7 actions include rotations, which a grid without headings does not n
 Parameters (``envs.make("dungeon_escape", **overrides)``)
     num_agents (3), num_chasers (0), size (7), view_radius (4),
     dragon_speed_min (0.2), dragon_speed_max (0.5), max_steps (50; the original's
-    3000 decisions in a far larger room).
+    3000 decisions in a far larger room). The hard variant's registered defaults:
+    num_agents 5, num_chasers 2, size 9, dragon speeds 0.1, max_steps 300.
 """
 
 from __future__ import annotations
@@ -226,6 +257,66 @@ class DungeonEscape(core.Env):
         dist = jnp.where(s.alive[None, :], dist, 10 * self.params.size)
         return s.agent_pos[jnp.argmin(dist, axis=1)]
 
+    def scripted_actions(self, s: DungeonState) -> jax.Array:
+        """A full-state scripted policy ``[A] int32`` (jittable, for tests and reference
+        returns). Roles: while the key dragon lives, the live agent nearest to it
+        (Manhattan, lowest slot on ties) rushes it; once the key lies on the ground,
+        the live agent nearest to it fetches it; the holder walks to the door; every
+        other agent stays put. Each agent takes the move that minimises the cost of
+        its next cell plus the cheapest path cost from there to its target, where a
+        cell costs 1, plus 20 next to a hazard (a cell a dragon can step onto), plus
+        1000 on a hazard or the portal. Hazards are the live chasers, and the key
+        dragon for every agent but the rusher."""
+        S = self.params.size
+        A, D = self.num_agents, self.num_dragons
+        big = jnp.float32(1e6)
+        far = 10 * S
+
+        def nearest_to(cell: jax.Array) -> jax.Array:
+            dist = jnp.where(s.alive, jnp.abs(s.agent_pos - cell).sum(-1), far)
+            return jnp.arange(A) == jnp.argmin(dist)
+
+        rusher = nearest_to(s.dragon_pos[0]) & s.dragon_alive[0]
+        fetcher = nearest_to(s.key_pos) & s.key_on_ground
+        target = jnp.where(
+            rusher[:, None],
+            s.dragon_pos[0],
+            jnp.where(fetcher[:, None], s.key_pos, jnp.where(s.has_key[:, None], self.door, s.agent_pos)),
+        )  # [A, 2]
+        hazard_dragon = s.dragon_alive[None, :] & ~((jnp.arange(D) == 0)[None, :] & rusher[:, None])  # [A, D]
+        xy = jnp.stack(jnp.meshgrid(jnp.arange(S), jnp.arange(S), indexing="ij"), -1)  # [S, S, 2]: (x, y)
+        gap = jnp.abs(xy[None, :, :, None, :] - s.dragon_pos[None, None, None, :, :]).sum(-1)  # [1, S, S, D]
+        on_hazard = jnp.any((gap == 0) & hazard_dragon[:, None, None, :], -1)  # [A, S, S]
+        by_hazard = jnp.any((gap == 1) & hazard_dragon[:, None, None, :], -1)
+        on_portal = jnp.all(xy == self.portal, -1)[None]
+        cell_cost = 1.0 + 20.0 * by_hazard + 1000.0 * (on_hazard | on_portal)  # [A, S, S]
+        at_target = jnp.all(xy[None] == target[:, None, None, :], -1)  # [A, S, S]
+
+        def relax(to_go: jax.Array) -> jax.Array:
+            """One Bellman-Ford sweep of the cost-to-target ``[A, S, S]``."""
+            via = jnp.pad(cell_cost + to_go, ((0, 0), (1, 1), (1, 1)), constant_values=big)
+            along_x = jnp.minimum(via[:, :-2, 1:-1], via[:, 2:, 1:-1])
+            best = jnp.minimum(along_x, jnp.minimum(via[:, 1:-1, :-2], via[:, 1:-1, 2:]))
+            return jnp.minimum(to_go, best)
+
+        def unconverged(carry):
+            return carry[0]
+
+        def sweep(carry):
+            _, to_go = carry
+            new = relax(to_go)
+            return jnp.any(new < to_go), new
+
+        to_go0 = jnp.where(at_target, 0.0, big)
+        _, to_go = jax.lax.while_loop(unconverged, sweep, (jnp.array(True), to_go0))
+        new = jnp.clip(s.agent_pos[:, None, :] + jnp.asarray(MOVES)[None], 0, S - 1)  # [A, 5, 2]
+        rows = jnp.arange(A)[:, None]
+        # A target reachable only across a hazard (a chaser standing on the key, say) is
+        # as good as none: cap the path cost, so that the agent waits out of reach.
+        onward = jnp.minimum(to_go[rows, new[..., 0], new[..., 1]], 500.0)
+        cost = cell_cost[rows, new[..., 0], new[..., 1]] + onward
+        return jnp.argmin(cost, axis=-1).astype(jnp.int32)
+
     # -- observation ---------------------------------------------------------------
     def _observe(self, s: DungeonState) -> tuple[jax.Array, jax.Array, jax.Array]:
         p = self.params
@@ -292,6 +383,42 @@ class DungeonEscape(core.Env):
         return img
 
 
+def episode_outcomes(env: DungeonEscape, key: jax.Array, num_episodes: int, scripted: bool) -> dict:
+    """Play ``num_episodes`` episodes side by side (jittable with ``env``,
+    ``num_episodes`` and ``scripted`` static), with uniformly random actions or with
+    :meth:`DungeonEscape.scripted_actions`, until every one has ended. Returns
+    ``[num_episodes]`` arrays: ``success`` and ``sacrificed`` (bool: the key dragon
+    was killed), ``truncated`` (bool: the time limit ended it) and ``length`` (int32
+    steps)."""
+    k_reset, key = jax.random.split(key)
+    state, _ = jax.vmap(env.reset)(jax.random.split(k_reset, num_episodes))
+    no = jnp.zeros((num_episodes,), bool)
+    out = {"success": no, "sacrificed": no, "truncated": no, "length": jnp.zeros((num_episodes,), jnp.int32)}
+
+    def playing(carry):
+        return ~jnp.all(carry[1])
+
+    def step(carry):
+        state, ended, out, key = carry
+        key, k_act, k_step = jax.random.split(key, 3)
+        if scripted:
+            actions = jax.vmap(env.scripted_actions)(state)
+        else:
+            actions = jax.random.randint(k_act, (num_episodes, env.num_agents), 0, env.num_actions)
+        new, ts = jax.vmap(env.step_no_reset)(jax.random.split(k_step, num_episodes), state, actions)
+        live = ~ended  # episodes still running before this step
+        keep = lambda n, o: jnp.where(live.reshape(live.shape + (1,) * (n.ndim - 1)), n, o)
+        out = {
+            "success": out["success"] | (live & (ts.info["success"] > 0)),
+            "sacrificed": out["sacrificed"] | (live & (ts.info["sacrifices"] > 0)),
+            "truncated": out["truncated"] | (live & ts.truncated),
+            "length": out["length"] + live,
+        }
+        return jax.tree.map(keep, new, state), ended | ts.done, out, key
+
+    return jax.lax.while_loop(playing, step, (state, no, out, key))[2]
+
+
 core.register("dungeon_escape", DungeonEscape, DungeonParams())
 core.register(
     "dungeon_escape_hard",
@@ -301,8 +428,8 @@ core.register(
         num_chasers=2,
         size=9,
         view_radius=4,
-        dragon_speed_min=0.4,
-        dragon_speed_max=0.4,
-        max_steps=80,
+        dragon_speed_min=0.1,
+        dragon_speed_max=0.1,
+        max_steps=300,
     ),
 )
