@@ -437,3 +437,42 @@ def test_heuristic_scores_big_blocks():
     value, alive = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(0), 16))
     assert float(value.mean()) > 5.0  # a random policy scores about 0.2
     assert np.any(~np.asarray(alive)[:, 4:])  # very large blocks do get scored
+
+
+def _returns(env, scripted: bool, n_envs: int, seed: int = 0) -> np.ndarray:
+    """The return of the first episode of each of ``n_envs`` environments ``[n_envs]``,
+    under :func:`heuristic_actions` or uniformly random actions."""
+
+    def run(key):
+        k0, key = jax.random.split(key)
+        state, _ = env.reset(k0)
+
+        def body(carry, k):
+            state, ret, ended = carry
+            ka, ks = jax.random.split(k)
+            if scripted:
+                actions = heuristic_actions(env, ka, state)
+            else:
+                actions = jax.random.randint(ka, (env.num_agents,), 0, env.num_actions)
+            new, ts = env.step_no_reset(ks, state, actions)
+            state = jax.tree.map(lambda n, o: jnp.where(ended, o, n), new, state)
+            return (state, ret + jnp.where(ended, 0.0, ts.group_reward), ended | ts.done), None
+
+        (_, ret, ended), _ = jax.lax.scan(body, (state, 0.0, False), jax.random.split(key, env.max_steps))
+        return ret, ended
+
+    ret, ended = jax.jit(jax.vmap(run))(jax.random.split(jax.random.PRNGKey(seed), n_envs))
+    assert np.all(np.asarray(ended))
+    return np.asarray(ret)
+
+
+def test_default_length_leaves_room_above_the_reference():
+    """At the default episode length (150 decisions) the scripted heuristic clears
+    the paper's reference return of 9 (9.9 over 2048 episodes, against 8.5 at 100
+    decisions), and a random policy stays below 0 (-0.23); the time penalty still
+    totals -0.5 per episode."""
+    env = make()
+    assert env.max_steps == 150 and env.params.time_penalty == 0.5
+    scripted = _returns(env, True, 256)
+    assert scripted.mean() > 9.0, scripted.mean()
+    assert _returns(env, False, 256).mean() < 0.0

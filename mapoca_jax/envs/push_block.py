@@ -75,15 +75,23 @@ total value (12); an episode's return in ``[-time_penalty, V - p]``.
 
 Parameters (``envs.make("push_block", **overrides)``)
     num_agents (3), num_small (2), num_large (2), num_very_large (2), size (7),
-    view_radius (3), time_penalty (0.5), max_steps (100; the original's 5000 physics
+    view_radius (3), time_penalty (0.5), max_steps (150; the original's 5000 physics
     steps, i.e. 1000 decisions in a far larger room).
 
-Reference figures (defaults; first episode of each of 2048 vmapped envs): a
-uniformly random policy returns -0.31 on average (it scores 0.19 of the 12
-available, about one episode in seven pushes a small block in, none clears the
-arena); the scripted :func:`heuristic_actions` (full state, shortest paths, one
-push at a time) returns 8.5 and clears the arena in 49% of episodes (9.9 and 76%
-with ``max_steps=150``).
+Episode length
+    The paper's reference return is 9 (of the 12 available). At ``max_steps=100``
+    the scripted policy below returns 8.5, so the reference would sit at what a
+    full-state script reaches and a learner could not be asked for it; from 150
+    decisions on it clears the reference (150: 9.9, 200: 10.2). The default is
+    150, the shortest of these: the time penalty keeps its weight (its total stays
+    ``-time_penalty`` per episode however long the episode).
+
+Reference figures (defaults, ``max_steps=150``; first episode of each of 2048
+vmapped envs): a uniformly random policy returns -0.23 on average (it scores 0.27
+of the 12 available, none clears the arena); the scripted
+:func:`heuristic_actions` (full state, shortest paths, one push at a time)
+returns 9.9 (10.2 scored) and clears the arena in 76% of episodes (with
+``max_steps=100``: random -0.31, scripted 8.5 and 49%).
 """
 
 from __future__ import annotations
@@ -111,7 +119,7 @@ class PushBlockParams:
     size: int = 7
     view_radius: int = 3
     time_penalty: float = 0.5
-    max_steps: int = 100
+    max_steps: int = 150
 
     @property
     def num_blocks(self) -> int:
