@@ -1,49 +1,47 @@
 """The paper's comparison: every algorithm on every task, several seeds each.
 
     python benchmarks/paper_comparison.py [--envs E ...] [--algos A ...] [--seeds 5]
-        [--steps ENV=N ...] [--out docs/paper_comparison] [--resume]
+        [--steps ENV=N ...] [--jobs 2] [--out docs/paper_comparison] [--report]
 
-Every (env, algo) cell trains ``--seeds`` seeds (0, 1, ...) as one vmapped program
-(``mapoca_jax.sweep.train_grid``) with the default ``TrainConfig`` except for
-``total_steps``, which comes from ``BUDGETS`` (or ``--steps ENV=N``); the trainer
-rounds it down to whole updates of 4096 env steps. Cells run one at a time, the
-fast algorithms first (ippo, mappo, coma, then mapoca, mapoca_absorbing); each
-writes, as soon as it finishes,
+Every (task, algorithm, seed) is one ordinary training run, ``python -m
+mapoca_jax.train --env ENV --algo ALGO --seed S --total-steps N`` with the default
+``TrainConfig`` otherwise, in a run folder under ``--runs`` (default
+``runs/paper_comparison``). Runs are the unit of work because they checkpoint and
+resume: a stopped comparison is started again with the same command, which skips
+the runs already recorded, resumes the ones with a checkpoint and starts the rest.
+``--jobs J`` runs J at a time, each pinned to its own core (``taskset``), which
+on a 2-core machine beats one run on both cores (small batches gain little from a
+second thread). The order is task by task, seed by seed, so that a partial
+comparison has balanced seeds across algorithms.
 
-* ``ENV-ALGO.csv``: one row per (seed, update): ``seed``, ``update``,
-  ``env_steps``, ``wall_time``, ``episode_return``, ``success_rate``, the task's
-  info per episode, losses, ...;
-* ``ENV-ALGO.json``: the cell's settings, timing (compile and train seconds) and
-  machine.
+A finished run is recorded in ``--out/ENV/ALGO-sS.csv`` (its ``metrics.csv``) and
+``ALGO-sS.json`` (config, compile and train seconds, env-steps/s, machine), the
+CSV written last. After every finished run, ``results.md`` and ``ENV.png`` are
+rewritten from every recorded run in ``--out``; ``--report`` only rewrites them.
 
-After every cell the script rewrites ``results.md`` (a table per task, from every
-finished cell in the folder) and ``ENV.png`` (return and the task's own measure
-against env steps, one colour per algorithm, mean over seeds with a 95% band).
-``--resume`` skips the cells whose CSV and JSON are already there, so a long run
-can be stopped and restarted; without it the script refuses to touch a folder that
-holds finished cells.
+Per seed: final = the mean of the last 10% of updates (updates in which no episode
+ended are skipped); steps to the reference = the env steps at which the 5-update
+moving mean first reaches the task's reference (the paper's expected reward:
+Baton Pass 15, Push Block 9; Dungeon Escape hard: success 0.9). The table gives the
+mean over seeds with a 95% Student-t interval, the range, and, beside them, the
+task's floor (a uniformly random policy) and ceiling (the task's scripted
+full-state policy) from the environments' docstrings.
 
-Final return (and success rate) of a seed: the mean over its last 10% of updates
-(updates in which no episode ended are skipped); the table gives the mean over
-seeds and a 95% Student-t interval. On simple_spread the trainer's
-``success_rate`` column is the number of steps per episode with every landmark
-covered (its ``success`` is a per-step flag, summed over the episode), not a rate,
-so the table leaves it out there.
-
-To redraw the table and plots from the CSVs alone: ``--resume`` with every cell
-finished trains nothing.
+simple_spread is also given on the scale of published MPE figures: the return
+summed over agents, ``sum_i r_i = team + (N - 1)(1 - local_ratio) G``, from the
+per-episode ``landmark_distance`` (``-G``) the task reports.
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
-import datetime
 import json
 import math
 import os
 import platform
+import shutil
+import subprocess
 import sys
 import time
 import warnings
@@ -54,15 +52,16 @@ import numpy as np
 from mapoca_jax.stats import mean_and_halfwidth
 from mapoca_jax.stats import smooth as smooth_curve
 
-ENVS = ("dungeon_escape", "baton_pass", "push_block", "simple_spread")
-# The fast MLP critics first, the attention critics last.
-ALGOS = ("ippo", "mappo", "coma", "mapoca", "mapoca_absorbing")
-# Environment steps per seed (see the header of results.md for how they were chosen).
-# Chosen so that the whole table (20 cells, 5 seeds) runs in about 75 minutes on a
-# shared 2-core CPU, where MA-POCA's attention critic trains 5 seeds at about 1.4k
-# env-steps/s on the 3-slot tasks and 0.9k on Baton Pass (6 slots), the MLP critics
-# at 18k to 37k.
-BUDGETS = {"dungeon_escape": 150_000, "baton_pass": 120_000, "push_block": 120_000, "simple_spread": 100_000}
+ENVS = ("baton_pass", "dungeon_escape_hard", "push_block", "simple_spread")
+# The paper's contrasts first (COMA, independent PPO), then MAPPO and the ablation.
+ALGOS = ("mapoca", "ippo", "coma", "mappo", "mapoca_absorbing")
+BUDGETS = {
+    "baton_pass": 2_000_000,
+    "dungeon_escape_hard": 1_000_000,
+    "push_block": 2_000_000,
+    "simple_spread": 100_000,
+    "dungeon_escape": 600_000,
+}
 LABELS = {
     "mapoca": "MA-POCA",
     "mapoca_absorbing": "MA-POCA (absorbing)",
@@ -70,20 +69,32 @@ LABELS = {
     "ippo": "PPO (independent)",
     "mappo": "MAPPO",
 }
-# Where success_rate is a rate per episode (see the module docstring).
-SUCCESS = {"dungeon_escape": "escaped", "baton_pass": "20 foods", "push_block": "all blocks"}
-# Each task's own progress measure beside the return: (name, per-update values from a run's columns).
+# The reference a run should reach: (column, threshold, text).
+REFERENCE = {
+    "baton_pass": ("episode_return", 15.0, "return 15"),
+    "push_block": ("episode_return", 9.0, "return 9"),
+    "dungeon_escape_hard": ("success_rate", 0.9, "success 0.9"),
+    "dungeon_escape": ("success_rate", 0.9, "success 0.9"),
+}
+# Where success_rate is a rate per episode.
+SUCCESS = {
+    "dungeon_escape": "escaped",
+    "dungeon_escape_hard": "escaped",
+    "baton_pass": "20 foods",
+    "push_block": "all blocks",
+}
+# Each task's own progress measure beside the return.
 MEASURES = {
-    "dungeon_escape": ("success rate", lambda r: r["success_rate"]),
     "baton_pass": ("foods eaten per episode", lambda r: r["food_eaten_per_episode"]),
     "push_block": ("blocks scored per episode", lambda r: r["blocks_scored_per_episode"]),
     "simple_spread": (
-        "share of landmarks covered",
-        lambda r: r["occupied_per_episode"] / r["episode_length"],
+        "return summed over agents (MPE scale)",
+        lambda r: r["episode_return"] - 2 * 0.5 * r["landmark_distance_per_episode"],
     ),
 }
-TAIL = 0.10  # final = mean over the last 10% of updates
+TAIL = 0.10
 DEFAULT_OUT = os.path.join("docs", "paper_comparison")
+DEFAULT_RUNS = os.path.join("runs", "paper_comparison")
 
 
 def mean_ci(values: Sequence[float]) -> tuple[float, float]:
@@ -101,106 +112,111 @@ def tail_mean(values: np.ndarray, frac: float = TAIL) -> float:
     return float(tail.mean()) if tail.size else math.nan
 
 
-def cell_name(env: str, algo: str) -> str:
-    return f"{env}-{algo}"
+def steps_to(env_steps: np.ndarray, values: np.ndarray, threshold: float, window: int = 5) -> float:
+    """Env steps at which the ``window``-update moving mean first reaches ``threshold``."""
+    smooth = smooth_curve(np.asarray(values, float), window)
+    hit = np.flatnonzero(np.nan_to_num(smooth, nan=-np.inf) >= threshold)
+    return float(env_steps[hit[0]]) if hit.size else math.nan
 
 
-def cell_done(out: str, env: str, algo: str) -> bool:
-    base = os.path.join(out, cell_name(env, algo))
+# -- one run ------------------------------------------------------------------------------
+def recorded(out: str, env: str, algo: str, seed: int) -> bool:
+    base = os.path.join(out, env, f"{algo}-s{seed}")
     return os.path.exists(base + ".csv") and os.path.exists(base + ".json")
 
 
-# -- running one cell ---------------------------------------------------------------------
-def run_cell(env: str, algo: str, seeds: int, total_steps: int, out: str) -> dict:
-    """Train ``seeds`` seeds of ``algo`` on ``env`` in one program; write its CSV and JSON."""
+def start_run(env: str, algo: str, seed: int, steps: int, runs: str, core: int | None) -> tuple:
+    """Start (or resume) one training run in a child process: ``(process, run folder, log)``."""
+    folder = os.path.join(runs, env, f"{algo}-s{seed}")
+    common = ["--quiet", "--compile-cache", "off"]
+    if os.path.isdir(os.path.join(folder, "checkpoints")) and os.listdir(os.path.join(folder, "checkpoints")):
+        args = ["--resume", folder, "--total-steps", str(steps), *common]
+    else:
+        shutil.rmtree(folder, ignore_errors=True)  # a run killed before its first checkpoint
+        args = ["--env", env, "--algo", algo, "--seed", str(seed), "--total-steps", str(steps)]
+        args += ["--out", folder, *common]
+    command = [sys.executable, "-m", "mapoca_jax.train", *args]
+    if core is not None and shutil.which("taskset"):
+        command = ["taskset", "-c", str(core), *command]
+    os.makedirs(os.path.dirname(folder), exist_ok=True)
+    log = open(folder + ".log", "a")  # noqa: SIM115 (closed when the run ends)
+    return subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT), folder, log
+
+
+def record_run(folder: str, out: str, env: str, algo: str, seed: int, core: int | None) -> dict:
+    """Copy a finished run's metrics into ``out/ENV/ALGO-sS.csv`` with its meta."""
     import jax
 
-    from mapoca_jax.sweep import train_grid
-    from mapoca_jax.train import TrainConfig
-
-    config = TrainConfig(env=env, algo=algo, total_steps=total_steps)
-    config.validate()
-    seed_list = list(range(seeds))
-    started = datetime.datetime.now(datetime.UTC)
-
-    last = [time.perf_counter()]
-
-    def progress(done: int, total: int) -> None:
-        now = time.perf_counter()
-        if now - last[0] > 60 or done == total:
-            last[0] = now
-            print(f"  {env}/{algo}: update {done}/{total}", flush=True)
-
-    rows, timing = train_grid(config, [config.hparams()], seed_list, on_chunk=progress)
-    env_steps = config.num_updates * config.batch_size
+    with open(os.path.join(folder, "summary.json")) as f:
+        summary = json.load(f)
+    with open(os.path.join(folder, "config.json")) as f:
+        config = json.load(f)
     meta = {
         "env": env,
         "algo": algo,
-        "seeds": seed_list,
-        "env_steps_per_seed": env_steps,
-        "num_updates": config.num_updates,
-        "compile_seconds": timing["compile_seconds"],
-        "train_seconds": timing["train_seconds"],
-        "env_steps_per_second": env_steps * len(seed_list) / timing["train_seconds"],
-        "started_utc": started.isoformat(timespec="seconds"),
-        "config": {**dataclasses.asdict(config), "env_kwargs": dict(config.env_kwargs)},
+        "seed": seed,
+        "config": config,
+        "summary": summary,
+        "pinned_core": core,
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
             "cpu_count": os.cpu_count(),
             "jax": jax.__version__,
-            "backend": jax.default_backend(),
             "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
         },
     }
-    base = os.path.join(out, cell_name(env, algo))
-    fields = ["seed"] + list(rows[0][0])
-    with open(base + ".csv.tmp", "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=fields)
-        writer.writeheader()
-        for seed, member in zip(seed_list, rows, strict=True):
-            for row in member:
-                writer.writerow({"seed": seed, **row})
+    base = os.path.join(out, env, f"{algo}-s{seed}")
+    os.makedirs(os.path.dirname(base), exist_ok=True)
     with open(base + ".json.tmp", "w") as f:
         json.dump(meta, f, indent=2)
     os.replace(base + ".json.tmp", base + ".json")
-    os.replace(base + ".csv.tmp", base + ".csv")  # the CSV last: it marks the cell done
+    shutil.copyfile(os.path.join(folder, "metrics.csv"), base + ".csv.tmp")
+    os.replace(base + ".csv.tmp", base + ".csv")  # the CSV last: it marks the run recorded
     return meta
 
 
-# -- reading finished cells ---------------------------------------------------------------
-def read_cell(out: str, env: str, algo: str) -> tuple[dict, dict[int, dict[str, np.ndarray]]]:
-    """``(meta, {seed: {column: values per update}})``."""
-    base = os.path.join(out, cell_name(env, algo))
-    with open(base + ".json") as f:
-        meta = json.load(f)
-    per_seed: dict[int, list[dict[str, str]]] = {}
-    with open(base + ".csv", newline="") as f:
-        for row in csv.DictReader(f):
-            per_seed.setdefault(int(row["seed"]), []).append(row)
-    as_float = lambda v: float(v) if v not in ("", None) else math.nan
-    runs = {s: {k: np.array([as_float(r[k]) for r in rs]) for k in rs[0]} for s, rs in per_seed.items()}
-    return meta, runs
+# -- reading recorded runs ----------------------------------------------------------------
+def read_runs(out: str, env: str, algo: str) -> dict[int, tuple[dict, dict[str, np.ndarray]]]:
+    """``{seed: (meta, {column: values per update})}`` of the recorded runs."""
+    folder = os.path.join(out, env)
+    runs = {}
+    if not os.path.isdir(folder):
+        return runs
+    for name in sorted(os.listdir(folder)):
+        if not (name.startswith(f"{algo}-s") and name.endswith(".csv")):
+            continue
+        seed = name[len(algo) + 2 : -4]
+        if not seed.isdigit() or not recorded(out, env, algo, int(seed)):
+            continue
+        with open(os.path.join(folder, name), newline="") as f:
+            rows = list(csv.DictReader(f))
+        with open(os.path.join(folder, name[:-4] + ".json")) as f:
+            meta = json.load(f)
+        as_float = lambda v: float(v) if v not in ("", None) else math.nan
+        runs[int(seed)] = (meta, {k: np.array([as_float(r[k]) for r in rows]) for k in rows[0]})
+    return runs
 
 
-def summarize_cell(env: str, meta: dict, runs: dict[int, dict[str, np.ndarray]]) -> dict:
-    finals = [tail_mean(r["episode_return"]) for r in runs.values()]
-    whole = [tail_mean(r["episode_return"], 1.0) for r in runs.values()]  # area under the curve / budget
-    success = [tail_mean(r["success_rate"]) for r in runs.values()] if env in SUCCESS else []
-    measure = [tail_mean(MEASURES[env][1](r)) for r in runs.values()] if env in MEASURES else []
-    return {
+def summarize(env: str, runs: dict[int, tuple[dict, dict[str, np.ndarray]]]) -> dict:
+    curves = [r for _, r in runs.values()]
+    finals = [tail_mean(r["episode_return"]) for r in curves]
+    out = {
         "seeds": len(runs),
         "return": mean_ci(finals),
         "return_range": (min(finals), max(finals)),
-        "run_mean": mean_ci(whole),
-        "success": mean_ci(success) if success else None,
-        "measure": mean_ci(measure) if measure and env != "dungeon_escape" else None,
-        "env_steps": meta["env_steps_per_seed"],
-        "train_seconds": meta["train_seconds"],
-        "compile_seconds": meta["compile_seconds"],
-        "sps": meta["env_steps_per_second"],
-        "load": (meta["machine"].get("load_average") or [math.nan])[0],
+        "success": mean_ci([tail_mean(r["success_rate"]) for r in curves]) if env in SUCCESS else None,
+        "measure": mean_ci([tail_mean(MEASURES[env][1](r)) for r in curves]) if env in MEASURES else None,
+        "env_steps": max(r["env_steps"][-1] for r in curves),
+        "train_seconds": [m["summary"]["train_seconds"] for m, _ in runs.values()],
+        "compile_seconds": [m["summary"]["compile_seconds"] for m, _ in runs.values()],
     }
+    if env in REFERENCE:
+        column, threshold, _ = REFERENCE[env]
+        hits = [steps_to(r["env_steps"], r[column], threshold) for r in curves]
+        out["reached"] = sum(math.isfinite(h) for h in hits)
+        out["steps_to_reference"] = [h for h in hits if math.isfinite(h)]
+    return out
 
 
 def _fmt(mean: float, half: float, digits: int) -> str:
@@ -216,79 +232,65 @@ def _minutes(seconds: float) -> str:
     return f"{minutes}:{rest:02d}"
 
 
-def write_results(out: str, envs: Sequence[str], algos: Sequence[str]) -> str:
-    """Rewrite ``results.md`` from every finished cell; return its text."""
-    from mapoca_jax.train import TrainConfig
+# The floor (uniformly random policy) and ceiling (scripted full-state policy) of each
+# task, as measured in the environments' docstrings (2048 episodes each).
+FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {}
 
-    c = TrainConfig()
-    metas = [read_cell(out, e, a)[0] for e in envs for a in algos if cell_done(out, e, a)]
-    machine = metas[0]["machine"] if metas else {}
+
+def _row(env: str, algo: str, s: dict) -> str:
+    success = _fmt(*s["success"], 3) if s["success"] else "–"
+    measure = f"{_fmt(*s['measure'], 2)} | " if s["measure"] else ""
+    lo, hi = s["return_range"]
+    if env in REFERENCE:
+        hits = s["steps_to_reference"]
+        median = f", median {np.median(hits) / 1e3:,.0f}k" if hits else ""
+        reach = f"{s['reached']}/{s['seeds']}{median} | "
+    else:
+        reach = ""
+    train = s["train_seconds"]
+    return (
+        f"| {LABELS.get(algo, algo)} (`{algo}`) | {s['seeds']} | {_fmt(*s['return'], 3)} | "
+        f"{lo:.3f} to {hi:.3f} | {success} | {measure}{reach}{s['env_steps'] / 1e3:,.0f}k | "
+        f"{_minutes(min(train))}-{_minutes(max(train))} | "
+        f"{min(s['compile_seconds']):.0f}-{max(s['compile_seconds']):.0f} s |"
+    )
+
+
+def write_results(out: str, envs: Sequence[str], algos: Sequence[str]) -> str:
+    """Rewrite ``results.md`` from every recorded run; return its text."""
     lines = [
-        "# MA-POCA against its baselines on the four tasks",
+        "# MA-POCA against its baselines on the paper's tasks",
         "",
-        "Written by `python benchmarks/paper_comparison.py` (see its docstring). Every cell:",
-        "the seeds trained as one vmapped program (`mapoca_jax.sweep.train_grid`) with the",
-        f"default `TrainConfig` except the budget: {c.num_envs} envs x {c.num_steps} steps = "
-        f"{c.batch_size} env steps per update, {c.num_epochs} epochs x {c.num_minibatches} minibatches, "
-        f"Adam lr {c.learning_rate:g} (constant), clip {c.clip_eps:g}, entropy {c.ent_coef:g}, "
-        f"gamma {c.gamma:g}, lambda {c.gae_lambda:g}, vf_coef {c.vf_coef:g}, hidden {c.hidden} x {c.layers} "
-        f"layers, {c.heads} heads, PRNG {c.prng_impl}, no gradient clipping.",
-        "",
-        f"Final = mean over a seed's last {TAIL:.0%} of updates; the table gives the mean over",
-        "seeds ± the half-width of a 95% Student-t interval, and the range over seeds.",
-        "Return over the run: the mean over every update (the area under the curve divided",
-        "by the budget), a measure of how fast a method learns.",
-        "Success: the share of episodes that escaped (Dungeon Escape), reached the cap of",
-        "20 foods (Baton Pass) or scored every block (Push Block); simple_spread has no",
-        "per-episode success. Beside it, each task's own measure: foods eaten (Baton Pass),",
-        "blocks scored (Push Block), the share of landmarks covered per step (simple_spread).",
-        "Env steps are per seed; wall time is the whole vmapped cell",
-        "(all seeds), train and compile apart; env-steps/s counts every seed's steps; load is",
-        "the machine's 1-minute load average when the cell ended (2 cores, shared).",
+        "Written by `python benchmarks/paper_comparison.py` (see its docstring): every entry",
+        "is a set of ordinary runs `python -m mapoca_jax.train --env ENV --algo ALGO --seed S",
+        "--total-steps N` with the default `TrainConfig`, each run pinned to one core of the",
+        "2-core CPU (two at a time). Final = mean over a seed's last 10% of updates; the table",
+        "gives the mean over seeds ± the half-width of a 95% Student-t interval and the range.",
+        "Reached: seeds whose 5-update moving mean reached the reference, and the median env",
+        "steps at which they did. Wall time: train time of one run (compile apart).",
+        "MAPPO trains on the group return, so it has posthumous credit too; the paper's",
+        "contrasts are COMA and independent PPO.",
     ]
-    if machine:
-        loads = [m["machine"]["load_average"][0] for m in metas if m["machine"].get("load_average")]
-        load_text = (
-            f", 1-minute load average {min(loads):.1f} to {max(loads):.1f} at the ends of cells"
-            if loads
-            else ""
-        )
-        lines += [
-            "",
-            f"Machine: {machine['processor']}, {machine['cpu_count']} cores, jax {machine['jax']} on "
-            f"{machine['backend']}{load_text} (shared with other jobs; wall times are indicative).",
-        ]
     for env in envs:
-        done = [a for a in algos if cell_done(out, env, a)]
+        rows = [(a, read_runs(out, env, a)) for a in algos]
+        rows = [(a, r) for a, r in rows if r]
         lines += ["", f"## {env}", ""]
-        if not done:
-            lines.append("(no finished cell)")
+        if not rows:
+            lines.append("(no recorded run)")
             continue
+        if env in FLOOR_AND_CEILING:
+            floor, ceiling = FLOOR_AND_CEILING[env]
+            lines += [f"Floor (uniformly random policy): {floor}. Ceiling (scripted policy): {ceiling}.", ""]
+        measure = f"final {MEASURES[env][0]} | " if env in MEASURES else ""
+        reach = f"reached {REFERENCE[env][2]} | " if env in REFERENCE else ""
         lines += [
             f"![{env}]({env}.png)",
             "",
-            "| algorithm | seeds | final return | range over seeds | return over the run | success | "
-            + (f"final {MEASURES[env][0]} | " if env in MEASURES and env != "dungeon_escape" else "")
-            + "env steps | train | compile | env-steps/s | load |",
-            "|---|---:|---:|---:|---:|---:|"
-            + ("---:|" if env in MEASURES and env != "dungeon_escape" else "")
-            + "---:|---:|---:|---:|---:|",
+            f"| algorithm | seeds | final return | range | success | {measure}{reach}"
+            "env steps | train (per run) | compile |",
+            "|---|---:|---:|---:|---:|" + "---:|" * (bool(measure) + bool(reach)) + "---:|---:|---:|",
         ]
-        for algo in algos:
-            if algo not in done:
-                lines.append(f"| {LABELS.get(algo, algo)} (`{algo}`) | – | not run | | | | | | | | |")
-                continue
-            s = summarize_cell(env, *read_cell(out, env, algo))
-            success = _fmt(*s["success"], 3) if s["success"] else "–"
-            measure = f"{_fmt(*s['measure'], 3)} | " if s["measure"] else ""
-            lo, hi = s["return_range"]
-            lines.append(
-                f"| {LABELS.get(algo, algo)} (`{algo}`) | {s['seeds']} | {_fmt(*s['return'], 3)} | "
-                f"{lo:.3f} to {hi:.3f} | {_fmt(*s['run_mean'], 3)} | {success} | {measure}"
-                f"{s['env_steps'] / 1e3:,.0f}k | "
-                f"{_minutes(s['train_seconds'])} | {s['compile_seconds']:.1f} s | {s['sps']:,.0f} | "
-                f"{s['load']:.1f} |"
-            )
+        lines += [_row(env, a, summarize(env, r)) for a, r in rows]
     text = "\n".join(lines) + "\n"
     with open(os.path.join(out, "results.md.tmp"), "w") as f:
         f.write(text)
@@ -297,40 +299,46 @@ def write_results(out: str, envs: Sequence[str], algos: Sequence[str]) -> str:
 
 
 def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str | None:
-    """``ENV.png``: return (and success) against env steps, one colour per algorithm."""
-    done = [a for a in algos if cell_done(out, env, a)]
-    if not done:
+    """``ENV.png``: return (and the task's measure) against env steps, mean over seeds, 95% band."""
+    cells = [(a, read_runs(out, env, a)) for a in algos]
+    cells = [(a, r) for a, r in cells if r]
+    if not cells:
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    keys = ["episode_return"] + (["measure"] if env in MEASURES else [])
-    warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)  # updates with no episode end
+    keys = ["episode_return"] + (["success_rate"] if env in SUCCESS else [])
+    keys += ["measure"] if env in MEASURES else []
+    warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
     warnings.filterwarnings("ignore", "Degrees of freedom", RuntimeWarning)
     fig, axes = plt.subplots(1, len(keys), figsize=(5.5 * len(keys), 4), squeeze=False)
     colours = {a: f"C{i}" for i, a in enumerate(ALGOS)}
     for ax, key in zip(axes[0], keys, strict=True):
-        for algo in done:
-            _, runs = read_cell(out, env, algo)
-            n = min(len(r["env_steps"]) for r in runs.values())
-            x = next(iter(runs.values()))["env_steps"][:n]
+        for algo, runs in cells:
+            curves = [r for _, r in runs.values()]
+            n = min(len(r["env_steps"]) for r in curves)
+            x = curves[0]["env_steps"][:n]
             column = (lambda r, key=key: r[key]) if key != "measure" else MEASURES[env][1]
-            ys = np.stack([smooth_curve(column(r)[:n], smooth) for r in runs.values()])
+            ys = np.stack([smooth_curve(column(r)[:n], smooth) for r in curves])
             mean, half = mean_and_halfwidth(ys)
             colour = colours.get(algo)
-            ax.plot(x, mean, color=colour, label=f"{LABELS.get(algo, algo)} (n={len(runs)})")
-            if len(runs) > 1:
+            ax.plot(x, mean, color=colour, label=f"{LABELS.get(algo, algo)} (n={len(curves)})")
+            if len(curves) > 1:
                 ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
+        if env in REFERENCE and REFERENCE[env][0] == key:
+            ax.axhline(REFERENCE[env][1], color="k", linestyle=":", linewidth=1, label="reference")
         ax.set_xlabel("environment steps (per seed)")
-        ax.set_ylabel("episode return" if key == "episode_return" else MEASURES[env][0])
+        names = {"episode_return": "team return", "success_rate": "success rate"}
+        ax.set_ylabel(names.get(key) or MEASURES[env][0])
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.suptitle(f"{env}: mean over seeds, 95% band")
     fig.tight_layout()
     path = os.path.join(out, f"{env}.png")
-    fig.savefig(path, dpi=110)
+    fig.savefig(path + ".tmp.png", dpi=110)
+    os.replace(path + ".tmp.png", path)
     plt.close(fig)
     return path
 
@@ -349,6 +357,53 @@ def _parse_steps(items: Sequence[str], envs: Sequence[str]) -> dict[str, int]:
     return budgets
 
 
+def _finished(folder: str, steps: int) -> bool:
+    """Whether the run in ``folder`` trained its whole budget of ``steps`` env steps."""
+    try:
+        with open(os.path.join(folder, "summary.json")) as f:
+            done = json.load(f)["env_steps"]
+        with open(os.path.join(folder, "config.json")) as f:
+            config = json.load(f)
+    except (OSError, ValueError, KeyError):
+        return False
+    batch = config["num_envs"] * config["num_steps"]
+    return done >= (steps // batch) * batch
+
+
+def run_all(units: list[tuple[str, str, int]], budgets, args, report) -> None:
+    """Run the units ``(env, algo, seed)``, ``args.jobs`` at a time, recording each."""
+    pending = list(units)
+    running: dict[int, tuple] = {}  # core -> (process, folder, log, unit, started)
+    cores = list(range(args.jobs))
+    while pending or running:
+        for core in cores:
+            if core not in running and pending:
+                env, algo, seed = unit = pending.pop(0)
+                folder = os.path.join(args.runs, env, f"{algo}-s{seed}")
+                if _finished(folder, budgets[env]):  # trained, but stopped before it was recorded
+                    record_run(folder, args.out, env, algo, seed, None)
+                    report(env)
+                    continue
+                process, folder, log = start_run(env, algo, seed, budgets[env], args.runs, core)
+                running[core] = (process, folder, log, unit, time.time())
+                print(f"start {env}/{algo}/s{seed} on core {core}", flush=True)
+        time.sleep(5)
+        for core, (process, folder, log, unit, started) in list(running.items()):
+            if process.poll() is None:
+                continue
+            log.close()
+            del running[core]
+            env, algo, seed = unit
+            if process.returncode != 0:
+                print(
+                    f"FAILED {env}/{algo}/s{seed} (exit {process.returncode}); see {folder}.log", flush=True
+                )
+                continue
+            record_run(folder, args.out, env, algo, seed, core)
+            print(f"done {env}/{algo}/s{seed} in {time.time() - started:.0f} s", flush=True)
+            report(env)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from mapoca_jax import algos as algo_registry
     from mapoca_jax import envs as env_registry
@@ -358,44 +413,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=env_registry.names())
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=algo_registry.names())
-    parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1 (at least 2)")
+    parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1")
     parser.add_argument(
         "--steps", nargs="*", default=[], metavar="ENV=N", help=f"per-seed budgets (default {BUDGETS})"
     )
-    parser.add_argument("--out", default=DEFAULT_OUT, help="output folder")
-    parser.add_argument("--resume", action="store_true", help="skip the cells already finished in --out")
+    parser.add_argument("--jobs", type=int, default=2, help="runs at a time, one per core")
+    parser.add_argument("--out", default=DEFAULT_OUT, help="where the results are recorded")
+    parser.add_argument("--runs", default=DEFAULT_RUNS, help="where the run folders live")
+    parser.add_argument("--report", action="store_true", help="only rewrite results.md and the plots")
     args = parser.parse_args(argv)
-    if args.seeds < 2:
-        parser.error("--seeds must be at least 2 (the table gives an interval over seeds)")
+    if args.seeds < 1 or args.jobs < 1:
+        parser.error("--seeds and --jobs must be at least 1")
     try:
         budgets = _parse_steps(args.steps, env_registry.names())
     except ValueError as err:
         parser.error(str(err))
-    # Fast algorithms first, whatever order they were given in.
-    algos = sorted(dict.fromkeys(args.algos), key=lambda a: ALGOS.index(a) if a in ALGOS else len(ALGOS))
     envs = list(dict.fromkeys(args.envs))
-    os.makedirs(args.out, exist_ok=True)
-    cells = [(e, a) for a in algos for e in envs]
-    finished = [c for c in cells if cell_done(args.out, *c)]
-    if finished and not args.resume:
-        names = ", ".join(cell_name(*c) for c in finished)
-        parser.error(f"{args.out} already holds finished cells ({names}); pass --resume or another --out")
-    # The table and plots show every cell in the folder, asked for this time or not.
+    algos = list(dict.fromkeys(args.algos))
     shown_envs = list(dict.fromkeys([*ENVS, *envs]))
     shown_algos = list(dict.fromkeys([*ALGOS, *algos]))
-    for i, (env, algo) in enumerate(cells):
-        if cell_done(args.out, env, algo):
-            print(f"[{i + 1}/{len(cells)}] {env}/{algo}: finished before, skipped", flush=True)
-            continue
-        print(f"[{i + 1}/{len(cells)}] {env}/{algo}: {args.seeds} seeds x {budgets[env]:,} steps", flush=True)
-        meta = run_cell(env, algo, args.seeds, budgets[env], args.out)
-        print(
-            f"[{i + 1}/{len(cells)}] {env}/{algo}: done, compile {meta['compile_seconds']:.1f} s, "
-            f"train {meta['train_seconds']:.1f} s ({meta['env_steps_per_second']:,.0f} env-steps/s)",
-            flush=True,
-        )
+    os.makedirs(args.out, exist_ok=True)
+
+    def report(env: str) -> None:
         write_results(args.out, shown_envs, shown_algos)
         plot_env(args.out, env, shown_algos)
+
+    if not args.report:
+        units = [
+            (e, a, s)
+            for e in envs
+            for s in range(args.seeds)
+            for a in algos
+            if not recorded(args.out, e, a, s)
+        ]
+        print(f"{len(units)} runs to do", flush=True)
+        run_all(units, budgets, args, report)
     for env in shown_envs:
         plot_env(args.out, env, shown_algos)
     print(write_results(args.out, shown_envs, shown_algos))
