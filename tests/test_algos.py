@@ -607,6 +607,11 @@ def test_mapoca_critic_does_not_see_dead_slots_but_its_absorbing_ablation_does()
 # it trains one.
 LEARN = dict(total_steps=98_304, num_envs=32, num_steps=64, num_minibatches=2, hidden=32)
 SEEDS = {"mapoca_absorbing": 1, "coma": 3, "ippo": 3, "mappo": 3}
+# COMA's Q critic learns too slowly at width 32 to beat random within this budget
+# (seeds 0-8 averaged 0.004 to 0.012 success with the spawned flag in its input,
+# 0.033 before it, carried by one seed); at the default width 64 seeds 0-8 average
+# 0.134 (0.149 for seeds 0-2), so it trains at 64.
+WIDTH = {"coma": 64}
 
 
 @pytest.fixture(scope="module")
@@ -634,7 +639,7 @@ def evaluate():
 
 @pytest.mark.parametrize("name", ["mapoca_absorbing", "coma", "ippo", "mappo"])
 def test_every_baseline_beats_a_random_policy_on_dungeon_escape(name, evaluate):
-    config = TrainConfig(algo=name, **LEARN)
+    config = TrainConfig(algo=name, **{**LEARN, "hidden": WIDTH.get(name, LEARN["hidden"])})
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(SEEDS[name]))
     state, _ = jax.jit(jax.vmap(make_train(config)))(keys)
     actors = state.params["actor"]
