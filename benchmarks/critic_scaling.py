@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
@@ -28,17 +29,17 @@ import numpy as np
 from bench_util import machine, time_in_turn, write_table
 
 from mapoca_jax import envs
-from mapoca_jax.algos import common, mapoca
+from mapoca_jax.algos import base, mapoca
 
 
 def program(A: int, batch: int, hidden: int):
     env = envs.make("simple_spread", num_agents=A)
-    algo = mapoca.make(env.num_actions, A, hidden, 2, 4)
+    algo = mapoca.make(env, SimpleNamespace(hidden=hidden, layers=2, heads=4, init="default"))
     k1, k2, k3, k4 = jax.random.split(jax.random.PRNGKey(A), 4)
     _, ts = jax.vmap(env.reset)(jax.random.split(k1, batch))
     active = ts.active & jax.random.bernoulli(k2, 0.8, ts.active.shape)
     active = active.at[:, 0].set(True)
-    batch_traj = common.Trajectory(
+    batch_traj = base.Trajectory(
         obs=ts.obs,
         active=active,
         spawned=jnp.zeros_like(active),
@@ -54,7 +55,7 @@ def program(A: int, batch: int, hidden: int):
         critic={},
     )
     tgt = {"group_return": jax.random.normal(k4, (batch,))}
-    hp = common.HParams(*(jnp.float32(x) for x in (1e-3, 0.01, 0.2, 0.99, 0.95, 0.5)))
+    hp = base.HParams(*(jnp.float32(x) for x in (1e-3, 0.01, 0.2, 0.99, 0.95, 0.5)))
     params = algo.init(k1, ts.obs[0], jnp.zeros((A,), jnp.int32), active[0])
     grad = jax.jit(jax.grad(lambda p: algo.critic_loss(p, batch_traj, tgt, hp)[0]))
     compiled = grad.lower(params).compile()

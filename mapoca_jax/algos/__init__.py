@@ -1,37 +1,25 @@
 """Algorithms: each module holds one critic, its targets and its loss.
 
-``make(name, env, config)`` returns a :class:`common.Algorithm` for the shared
-trainer; ``names()`` lists the choices.
+``make(name, env, config)`` returns a :class:`base.Algorithm` for the shared
+trainer; ``names()`` lists the choices and ``metric_names(name)`` the metrics an
+update of ``name`` reports.
 
 Each algorithm is one module with its critic, targets and loss (equations in
-its docstring): ``mapoca``, ``mapoca_absorbing`` (``absorbing.py``), ``coma``,
-``ippo``, ``mappo``. The interface is :class:`common.Algorithm`.
+its docstring) that registers itself (:func:`base.register`): ``mapoca``,
+``mapoca_absorbing`` (``absorbing.py``), ``coma``, ``ippo``, ``mappo``. Every
+module of this package is imported here, so a new algorithm is one new module.
+The interface is :class:`base.Algorithm`; the shared loss pieces are in
+:mod:`losses`.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import importlib
+import pkgutil
 
-from mapoca_jax.algos import absorbing, coma, common, ippo, mapoca, mappo
+from mapoca_jax.algos.base import POLICY_METRICS, Algorithm, make, metric_names, names, register
 
-_MAKERS = {
-    "mapoca": lambda env, c: mapoca.make(
-        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads, c.init
-    ),
-    "mapoca_absorbing": lambda env, c: absorbing.make(
-        env.num_actions, env.num_agents, c.hidden, c.layers, c.heads, c.init
-    ),
-    "coma": lambda env, c: coma.make(env.num_actions, c.hidden, c.layers, c.init),
-    "ippo": lambda env, c: ippo.make(c.hidden, c.layers, c.init),
-    "mappo": lambda env, c: mappo.make(c.hidden, c.layers, c.init),
-}
+for _module in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_module.name}")  # each algorithm registers itself
 
-
-def names() -> list[str]:
-    return sorted(_MAKERS)
-
-
-def make(name: str, env: Any, config: Any) -> common.Algorithm:
-    if name not in _MAKERS:
-        raise ValueError(f"unknown algorithm {name!r}; choose one of: {', '.join(names())}")
-    return _MAKERS[name](env, config)
+__all__ = ["POLICY_METRICS", "Algorithm", "make", "metric_names", "names", "register"]

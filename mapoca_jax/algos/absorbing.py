@@ -28,8 +28,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mapoca_jax.algos import common, mapoca
-from mapoca_jax.networks import POCACritic, absorbing_state
+from mapoca_jax.algos import losses, mapoca
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
+from mapoca_jax.networks import absorbing_state
 
 
 def absorbing_inputs(obs, actions, active, spawned):
@@ -39,18 +40,9 @@ def absorbing_inputs(obs, actions, active, spawned):
     return absorbing_state(obs, active, spawned), jnp.where(active, actions, 0), jnp.ones_like(active)
 
 
-def make(
-    num_actions: int, max_agents: int, hidden: int, layers: int, heads: int, init: str = "default"
-) -> common.Algorithm:
-    inner = mapoca.make(num_actions, max_agents, hidden, layers, heads, init)
-    critic = POCACritic(
-        num_actions=num_actions,
-        max_agents=max_agents,
-        hidden=hidden,
-        layers=layers,
-        heads=heads,
-        init_scheme=init,
-    )
+def make(env, config) -> Algorithm:
+    inner = mapoca.make(env, config)
+    critic = mapoca.critic_of(env, config)
 
     def init(key, obs, actions, active):
         # shapes only; ``spawned = active`` as at a reset
@@ -63,18 +55,20 @@ def make(
         # the "new agent" flags are in x; MA-POCA's own rollout reads no spawned masks
         return inner.rollout(params, x, a, every, None, next_x, next_every, None)
 
-    def targets(traj: common.Trajectory, hp: common.HParams, params):
+    def targets(traj: Trajectory, hp, params):
         tgt, advantage, _ = inner.targets(traj, hp)  # reads only rewards, episode ends and the critic outputs
         return tgt, advantage, params
 
-    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+    def critic_loss(params, batch: Trajectory, tgt, hp):
         value, baseline = critic.apply(
             params, *absorbing_inputs(batch.obs, batch.action, batch.active, batch.spawned)
         )
-        G = tgt["group_return"]
-        value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
-        baseline_loss = common.masked_mean(jnp.square(G[..., None] - baseline), batch.active)
-        loss = hp.vf_coef * (value_loss + 0.5 * baseline_loss)
+        loss, value_loss, baseline_loss = losses.value_and_agent_loss(
+            tgt["group_return"], value, baseline, batch.active, hp
+        )
         return loss, {"value_loss": value_loss, "baseline_loss": baseline_loss}
 
-    return common.Algorithm("mapoca_absorbing", init, rollout, targets, critic_loss)
+    return Algorithm("mapoca_absorbing", init, rollout, targets, critic_loss)
+
+
+register("mapoca_absorbing", make, metrics=mapoca.METRICS)

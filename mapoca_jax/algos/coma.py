@@ -43,7 +43,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from mapoca_jax.algos import common
+from mapoca_jax.algos import losses
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
 from mapoca_jax.networks import MLP, Dense, ValueMLP, absorbing_state, flatten_agents, layer_init
 
 
@@ -84,8 +85,9 @@ def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
     return jnp.sum(policy * q, axis=-1)
 
 
-def make(num_actions: int, hidden: int, layers: int, init: str = "default") -> common.Algorithm:
-    q_critic = COMACritic(num_actions=num_actions, hidden=hidden, layers=layers, init_scheme=init)
+def make(env, config) -> Algorithm:
+    hidden, layers, init = config.hidden, config.layers, config.init
+    q_critic = COMACritic(num_actions=env.num_actions, hidden=hidden, layers=layers, init_scheme=init)
     v_critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
 
     def state(obs, active, spawned):
@@ -113,18 +115,20 @@ def make(num_actions: int, hidden: int, layers: int, init: str = "default") -> c
             "next_value": v_critic.apply(params["v"], state(next_obs, next_active, next_spawned)),
         }
 
-    def targets(traj: common.Trajectory, hp: common.HParams, params):
-        group_return = common.group_return(traj, hp)  # [T, B]
+    def targets(traj: Trajectory, hp, params):
+        group_return = losses.group_return(traj, hp)  # [T, B]
         advantage = traj.critic["q_taken"] - traj.critic["baseline"]  # [T, B, A]
         return {"group_return": group_return}, advantage, params
 
-    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+    def critic_loss(params, batch: Trajectory, tgt, hp):
         _, taken = q_taken(params, batch.obs, batch.action, batch.active, batch.spawned)  # [M, A]
         value = v_critic.apply(params["v"], state(batch.obs, batch.active, batch.spawned))  # [M]
-        G = tgt["group_return"]
-        value_loss = common.masked_mean(jnp.square(G - value), jnp.any(batch.active, axis=-1))
-        q_loss = common.masked_mean(jnp.square(G[..., None] - taken), batch.active)
-        loss = hp.vf_coef * (value_loss + 0.5 * q_loss)
+        loss, value_loss, q_loss = losses.value_and_agent_loss(
+            tgt["group_return"], value, taken, batch.active, hp
+        )
         return loss, {"value_loss": value_loss, "q_loss": q_loss}
 
-    return common.Algorithm("coma", init, rollout, targets, critic_loss)
+    return Algorithm("coma", init, rollout, targets, critic_loss)
+
+
+register("coma", make, metrics=("value_loss", "q_loss"))

@@ -14,7 +14,7 @@ refilled within the step: ``next_spawned``)::
     G^j_t     = r_t + gamma [(1 - lambda) V(o^j_{t+1}) + lambda G^j_{t+1}]
 
 with the bracket 0 where ``term^j_t`` and ``V`` of the agent's final observation
-where it was truncated alive or the segment ends (``common.lambda_returns`` on
+where it was truncated alive or the segment ends (``losses.lambda_returns`` on
 ``[T, B, A]``). An agent that appears in a slot mid-episode starts its own return
 there: the recursion never reads the entries before it, which are inactive or,
 for a slot refilled within a step, end the previous agent's return. The entries
@@ -30,11 +30,12 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from mapoca_jax.algos import common
+from mapoca_jax.algos import losses
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
 from mapoca_jax.networks import ValueMLP
 
 
-def agent_episode_ends(traj: common.Trajectory) -> tuple:
+def agent_episode_ends(traj: Trajectory) -> tuple:
     """``(term, end) [T, B, A]``: where each agent's own return stops (see above)."""
     stays = traj.next_active & ~traj.next_spawned  # the same agent holds the slot at t + 1
     died = traj.active & ~stays
@@ -43,8 +44,8 @@ def agent_episode_ends(traj: common.Trajectory) -> tuple:
     return term, end
 
 
-def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
-    critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
+def make(env, config) -> Algorithm:
+    critic = ValueMLP(hidden=config.hidden, layers=config.layers, init_scheme=config.init)
 
     def init(key, obs, actions, active):
         return critic.init(key, obs)
@@ -54,18 +55,21 @@ def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
         value of an agent that left is never read)."""
         return {"value": critic.apply(params, obs), "next_value": critic.apply(params, next_obs)}
 
-    def targets(traj: common.Trajectory, hp: common.HParams, params):
+    def targets(traj: Trajectory, hp, params):
         reward = jnp.where(traj.active, traj.team_reward[..., None], 0.0)  # [T, B, A]
         term, end = agent_episode_ends(traj)
-        agent_return = common.lambda_returns(
+        agent_return = losses.lambda_returns(
             reward, traj.critic["next_value"], term, end, hp.gamma, hp.gae_lambda
         )  # [T, B, A]
         advantage = agent_return - traj.critic["value"]
         return {"agent_return": agent_return}, advantage, params
 
-    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+    def critic_loss(params, batch: Trajectory, tgt, hp):
         value = critic.apply(params, batch.obs)  # [M, A]
-        value_loss = common.masked_mean(jnp.square(tgt["agent_return"] - value), batch.active)
+        value_loss = losses.squared_error(tgt["agent_return"], value, batch.active)
         return hp.vf_coef * value_loss, {"value_loss": value_loss}
 
-    return common.Algorithm("ippo", init, rollout, targets, critic_loss)
+    return Algorithm("ippo", init, rollout, targets, critic_loss)
+
+
+register("ippo", make, metrics=("value_loss",))

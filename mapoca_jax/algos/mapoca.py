@@ -31,23 +31,27 @@ with ``vf_coef = 0.5`` by default, i.e. ML-Agents' ``0.5 (L_V + 0.5 L_b)``.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
-
-from mapoca_jax.algos import common
+from mapoca_jax.algos import losses
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
 from mapoca_jax.networks import POCACritic
 
+METRICS = ("value_loss", "baseline_loss")
 
-def make(
-    num_actions: int, max_agents: int, hidden: int, layers: int, heads: int, init: str = "default"
-) -> common.Algorithm:
-    critic = POCACritic(
-        num_actions=num_actions,
-        max_agents=max_agents,
-        hidden=hidden,
-        layers=layers,
-        heads=heads,
-        init_scheme=init,
+
+def critic_of(env, config) -> POCACritic:
+    """The POCA critic for ``env`` (its slots fix ``max_agents``) and ``config``."""
+    return POCACritic(
+        num_actions=env.num_actions,
+        max_agents=env.num_agents,
+        hidden=config.hidden,
+        layers=config.layers,
+        heads=config.heads,
+        init_scheme=config.init,
     )
+
+
+def make(env, config) -> Algorithm:
+    critic = critic_of(env, config)
 
     def init(key, obs, actions, active):
         return critic.init(key, obs, actions, active)
@@ -59,18 +63,19 @@ def make(
         next_value = critic.apply(params, next_obs, next_active, method=POCACritic.value)
         return {"value": value, "baseline": baseline, "next_value": next_value}
 
-    def targets(traj: common.Trajectory, hp: common.HParams, params=None):
-        group_return = common.group_return(traj, hp)  # [T, B]
+    def targets(traj: Trajectory, hp, params=None):
+        group_return = losses.group_return(traj, hp)  # [T, B]
         advantage = group_return[..., None] - traj.critic["baseline"]  # [T, B, A]
         return {"group_return": group_return}, advantage, params
 
-    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+    def critic_loss(params, batch: Trajectory, tgt, hp):
         value, baseline = critic.apply(params, batch.obs, batch.action, batch.active)
-        G = tgt["group_return"]
-        any_live = jnp.any(batch.active, axis=-1)
-        value_loss = common.masked_mean(jnp.square(G - value), any_live)
-        baseline_loss = common.masked_mean(jnp.square(G[..., None] - baseline), batch.active)
-        loss = hp.vf_coef * (value_loss + 0.5 * baseline_loss)
+        loss, value_loss, baseline_loss = losses.value_and_agent_loss(
+            tgt["group_return"], value, baseline, batch.active, hp
+        )
         return loss, {"value_loss": value_loss, "baseline_loss": baseline_loss}
 
-    return common.Algorithm("mapoca", init, rollout, targets, critic_loss)
+    return Algorithm("mapoca", init, rollout, targets, critic_loss)
+
+
+register("mapoca", make, metrics=METRICS)

@@ -41,7 +41,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from mapoca_jax.algos import common
+from mapoca_jax.algos import losses
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
 from mapoca_jax.networks import ValueMLP, absorbing_state, flatten_agents
 
 VALUE_NORM_BETA = 0.99
@@ -68,8 +69,8 @@ def value_norm_stats(vn: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array]:
 
 def value_norm_update(vn, x: jax.Array, mask: jax.Array, beta: float = VALUE_NORM_BETA):
     """Fold the masked entries of ``x`` into the moving averages."""
-    mean = common.masked_mean(x, mask)
-    mean_sq = common.masked_mean(jnp.square(x), mask)
+    mean = losses.masked_mean(x, mask)
+    mean_sq = losses.masked_mean(jnp.square(x), mask)
     return {
         "m1": beta * vn["m1"] + (1.0 - beta) * mean,
         "m2": beta * vn["m2"] + (1.0 - beta) * mean_sq,
@@ -77,8 +78,8 @@ def value_norm_update(vn, x: jax.Array, mask: jax.Array, beta: float = VALUE_NOR
     }
 
 
-def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
-    critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)
+def make(env, config) -> Algorithm:
+    critic = ValueMLP(hidden=config.hidden, layers=config.layers, init_scheme=config.init)
 
     def value(params, obs, active, spawned):
         """The value in return units, ``[...]``."""
@@ -96,18 +97,21 @@ def make(hidden: int, layers: int, init: str = "default") -> common.Algorithm:
             "next_value": value(params, next_obs, next_active, next_spawned),
         }
 
-    def targets(traj: common.Trajectory, hp: common.HParams, params):
-        group_return = common.group_return(traj, hp)  # [T, B]
+    def targets(traj: Trajectory, hp, params):
+        group_return = losses.group_return(traj, hp)  # [T, B]
         advantage = jnp.broadcast_to((group_return - traj.critic["value"])[..., None], traj.active.shape)
         any_live = jnp.any(traj.active, axis=-1)
         params = {**params, "value_norm": value_norm_update(params["value_norm"], group_return, any_live)}
         return {"group_return": group_return}, advantage, params
 
-    def critic_loss(params, batch: common.Trajectory, tgt, hp: common.HParams):
+    def critic_loss(params, batch: Trajectory, tgt, hp):
         mu, sigma = value_norm_stats(jax.lax.stop_gradient(params["value_norm"]))
         v = critic.apply(params["net"], central_state(batch.obs, batch.active, batch.spawned))  # [M]
         target = (tgt["group_return"] - mu) / sigma
-        value_loss = common.masked_mean(jnp.square(target - v), jnp.any(batch.active, axis=-1))
+        value_loss = losses.group_value_loss(target, v, batch.active)
         return hp.vf_coef * value_loss, {"value_loss": value_loss}
 
-    return common.Algorithm("mappo", init, rollout, targets, critic_loss)
+    return Algorithm("mappo", init, rollout, targets, critic_loss)
+
+
+register("mappo", make, metrics=("value_loss",))
