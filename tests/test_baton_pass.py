@@ -13,11 +13,14 @@ from mapoca_jax.envs.baton_pass import BatonPassState
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
 
-ENV = envs.make("baton_pass")  # random layouts, 6 slots, 11 x 11, court 2..8, 400 steps, 20 foods
-VIEW = envs.make("baton_pass", view_radius=3)  # the same with a local view
+# The rules are tested on an 11 x 11 grid (court 2..8, 400 steps), whose coordinates the
+# hand-built states below use; DEFAULT is the task as registered (9 x 9, court 2..6, 300 steps).
+ENV = envs.make("baton_pass", size=11, view_radius=10, max_steps=400)  # random layouts, 6 slots
+DEFAULT = envs.make("baton_pass")
+VIEW = envs.make("baton_pass", size=11, view_radius=3, max_steps=400)  # the same with a local view
 SMALL = envs.make("baton_pass", max_agents=3, size=7, margin=1, view_radius=3, max_steps=60, max_food=4)
-FOOD, BUTTON = [2, 5], [8, 5]  # the fixed layout of the default size
-LO, HI = 2, 8  # the default court: cells 2..8 on both axes
+FOOD, BUTTON = [2, 5], [8, 5]  # the fixed layout of ENV's size
+LO, HI = 2, 8  # ENV's court: cells 2..8 on both axes
 PENALTY = 2.5 / 400  # per live agent and step
 
 _JIT: dict = {}
@@ -108,10 +111,10 @@ def in_court(env, cells):
 # -- API, parameters ------------------------------------------------------------------
 def test_registered_and_sizes():
     assert "baton_pass" in envs.names()
-    assert ENV.num_agents == 6 and ENV.num_actions == 5 and ENV.obs_dim == 13 + 3 * 5 == 28
+    assert DEFAULT.num_agents == 6 and DEFAULT.num_actions == 5 and DEFAULT.obs_dim == 13 + 3 * 5 == 28
     assert SMALL.obs_dim == 13 + 3 * 2
-    p = ENV.params
-    assert (p.size, p.margin, p.view_radius, p.spawn_distance, p.max_steps) == (11, 2, 10, 2, 400)
+    p = DEFAULT.params
+    assert (p.size, p.margin, p.view_radius, p.spawn_distance, p.max_steps) == (9, 2, 8, 2, 300)
     assert p.random_layout and p.max_food == 20 and p.live_penalty == 2.5
 
 
@@ -450,7 +453,7 @@ def test_time_limit_truncates():
     assert int(s.time) == 0
 
 
-@pytest.mark.parametrize("env", [ENV, SMALL], ids=["default", "small"])
+@pytest.mark.parametrize("env", [DEFAULT, SMALL], ids=["default", "small"])
 def test_an_agent_alive_all_episode_costs_live_penalty(env):
     """Two agents that stay the whole episode (one keeps its eat and press, so it
     does not terminate) cost the group 2 x live_penalty over max_steps steps."""
@@ -473,9 +476,12 @@ def test_an_agent_alive_all_episode_costs_live_penalty(env):
 def test_fixed_layout():
     """The original's court: food and button on the middle row, a quarter of the way
     in from opposite walls; the first agent in the centre."""
-    s = envs.make("baton_pass", random_layout=False)._reset(jax.random.PRNGKey(5))
+    s = envs.make("baton_pass", size=11, random_layout=False)._reset(jax.random.PRNGKey(5))
     assert np.asarray(s.food_pos).tolist() == FOOD and np.asarray(s.button_pos).tolist() == BUTTON
     assert np.asarray(s.agent_pos[0]).tolist() == [5, 5]
+    s = envs.make("baton_pass", random_layout=False)._reset(jax.random.PRNGKey(5))  # the default 9 x 9
+    assert np.asarray(s.food_pos).tolist() == [2, 4] and np.asarray(s.button_pos).tolist() == [6, 4]
+    assert np.asarray(s.agent_pos[0]).tolist() == [4, 4]
     small = envs.make("baton_pass", size=7, margin=2, spawn_distance=1, random_layout=False)
     s = small._reset(jax.random.PRNGKey(5))
     assert np.asarray(s.food_pos).tolist() == [2, 3] and np.asarray(s.button_pos).tolist() == [4, 3]
@@ -500,20 +506,22 @@ def test_scripted_policy_moves():
 
 def test_scripted_reference_figures():
     """The docstring's figures (2048 episodes) checked on 256 (tolerances of about 5
-    standard errors): the scripted policy 18.44 with the cap in 99.8%; with 10% random
-    actions an early end in 0.1%; uniformly random actions -0.05."""
-    r = ENV.scripted_episodes(jax.random.PRNGKey(0), 256)
-    assert r["return"].mean() == pytest.approx(18.44, abs=0.15), r["return"].mean()
+    standard errors), at the registered defaults: the scripted policy 18.41 with the
+    cap always; with 10% random actions an early end in 0.2%; uniformly random
+    actions 0.01."""
+    env = DEFAULT
+    r = env.scripted_episodes(jax.random.PRNGKey(0), 256)
+    assert r["return"].mean() == pytest.approx(18.41, abs=0.15), r["return"].mean()
     assert r["capped"].mean() >= 0.97 and not r["early"].any()
-    assert np.all(r["return"] < r["foods"]) and np.all(r["return"] > r["foods"] - 2.5 * ENV.num_agents)
-    r = ENV.scripted_episodes(jax.random.PRNGKey(1), 256, random_share=0.1)
+    assert np.all(r["return"] < r["foods"]) and np.all(r["return"] > r["foods"] - 2.5 * env.num_agents)
+    r = env.scripted_episodes(jax.random.PRNGKey(1), 256, random_share=0.1)
     assert r["early"].mean() <= 0.02 and r["capped"].mean() >= 0.93, (r["early"].mean(), r["capped"].mean())
-    r = ENV.scripted_episodes(jax.random.PRNGKey(2), 256, random_share=1.0)
-    assert abs(r["return"].mean() + 0.05) < 0.15 and r["early"].mean() > 0.98, r["return"].mean()
+    r = env.scripted_episodes(jax.random.PRNGKey(2), 256, random_share=1.0)
+    assert abs(r["return"].mean() - 0.01) < 0.15 and r["early"].mean() > 0.98, r["return"].mean()
 
 
 # -- play ------------------------------------------------------------------------------
-@pytest.mark.parametrize("env", [ENV, SMALL], ids=["default", "small"])
+@pytest.mark.parametrize("env", [DEFAULT, SMALL], ids=["default", "small"])
 @settings(max_examples=8, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), greedy=st.booleans())
 def test_play_invariants(env, seed, greedy):

@@ -12,19 +12,19 @@ button off, the two alternate, and at any moment at most one live agent can stil
 eat and at most one can still press: the newest one. The score is a relay.
 
 Arena
-    A ``size x size`` grid (default 11) inside four walls, and every wall is an
+    A ``size x size`` grid (default 9) inside four walls, and every wall is an
     exit, as in the original (each of its four walls removes an agent that touches
     it): an agent that moves off the grid walks into a wall and leaves. No cell is
     an exit: an agent ``k`` cells in from a wall (``k = 0`` on an edge cell) is
     ``k + 1`` moves from leaving. Cells may hold several agents. The food,
     the button, the first agent and every newcomer lie in the *court*, the cells at
     least ``margin`` (default 2) in from the walls: a ``(size - 2 margin)``-wide
-    square (7 x 7 by default). With ``random_layout`` (default) the food, the button
+    square (5 x 5 by default). With ``random_layout`` (default) the food, the button
     and the first agent are three distinct court cells drawn uniformly at each
     reset; otherwise they are the original's: the food and the button on the middle
     row ``size // 2``, ``max(size // 4, margin)`` cells in from the left and the
-    right wall, the first agent in the centre (food ``(2, 5)``, button ``(8, 5)``,
-    agent ``(5, 5)`` by default). The food always reappears on its own cell. The
+    right wall, the first agent in the centre (food ``(2, 4)``, button ``(6, 4)``,
+    agent ``(4, 4)`` by default). The food always reappears on its own cell. The
     button is "on" exactly while the food is present.
 
 Rules, in the order applied within one step
@@ -57,30 +57,35 @@ Scaling
     a drag of 4, 5 physics steps per decision), so the court is about 12 decisions
     wide, the food and the button are 20 units (about 6 decisions) apart and 10
     units (about 3 decisions) from the nearest wall, and a newcomer appears 3 units
-    (about a cell) from the button. Hence 11 cells, and a margin of 2 that keeps the
-    food and the button at least 3 moves from leaving. The size and the margin were
-    set by measurement, too: where court cells lie on the edge (one move from
+    (about a cell) from the button. Those proportions would give about 11 cells;
+    the default is 9, with a margin of 2 that keeps the food and the button at
+    least 3 moves from leaving. The size and the margin were set by measurement:
+    where court cells lie on the edge (one move from
     leaving), an agent that errs now and then walks out while it still has work. The
     scripted policy below, with each action replaced by a uniformly random one with
     probability 0.1, ended early (terminated before the food cap) in this share of
     its first episodes (2048, ``max_steps = 2000``): with ``margin = 0``, 61% (size
     7), 57% (9), 50% (11), 46% (13); with ``margin = 1``, 4.9% (9) and 5.0% (11);
     with ``margin = 2``, 0.2% (9 and 11); with ``margin = 3``, 0% (11). What
-    matters is the distance from the court to the walls, not the size; 11 with 2
-    keeps the original's proportions and a 7 x 7 court of varied layouts.
+    matters is the distance from the court to the walls, not the size. Between 9
+    and 11 with a margin of 2 the difference is how far a learner must explore:
+    MA-POCA with the default ``TrainConfig`` (seed 0) reached a return of 15
+    after 290k env steps on 9 x 9 (5 x 5 court), while on 11 x 11 (7 x 7 court)
+    it was still at 2.2 after 750k, so 9 it is, the smallest size at which the
+    spawn ring fits (``spawn_distance`` 2 needs a 5-cell court).
     ``spawn_distance`` is 2: the original's 3 units are about one cell, which would
     put the newcomer next to the button and the presser; 2 keeps them apart, and
     the ring keeps at least 5 court cells wherever the button is (16 in the middle
-    of the court). ``view_radius`` 10 sees the whole default grid, as the original's
+    of the court). ``view_radius`` 8 sees the whole default grid, as the original's
     rays (70 units long) see its whole court: an agent at the food always sees the
     button. The original gives ``-2.5 * N / 20000`` per physics step over at most
     20000 physics steps (4000 decisions), i.e. an agent that stays alive the whole
     episode costs the group 2.5. Here the same total is spread over ``max_steps``
     decisions: ``-live_penalty * N / max_steps`` per step with ``live_penalty =
-    2.5``. The food cap (20) is the original's. ``max_steps`` (400) is the scaled
-    time limit: the scripted policy reaches the cap within it in 99.8% of the
-    episodes (in 95.2% within 300) with a median of 173 steps, so a live agent
-    costs a group that relays at that pace about 1.1, not 2.5. The original's agent
+    2.5``. The food cap (20) is the original's. ``max_steps`` (300) is the scaled
+    time limit: the scripted policy reaches the cap within it in every episode,
+    with a median of 122 steps, so a live agent costs a group that relays at that
+    pace about 1.0, not 2.5. The original's agent
     count is unbounded; here ``max_agents`` padded slots (default 6) bound it; 6
     leave a learner room to be slow to leave while keeping the critic, whose cost
     grows with the square of the slot count (the cube for the per-agent baselines),
@@ -114,19 +119,19 @@ Info (scalars per step): ``success`` (1 when the food cap is reached),
 ``num_live`` (live agents after the step).
 
 Parameters (``envs.make("baton_pass", **overrides)``)
-    max_agents (6), size (11), view_radius (10), margin (2, at most
+    max_agents (6), size (9), view_radius (8), margin (2, at most
     ``(size - 3) // 2``), spawn_distance (2, at most ``(size - 2 margin) // 2``),
-    max_food (20), live_penalty (2.5), random_layout (True), max_steps (400).
+    max_food (20), live_penalty (2.5), random_layout (True), max_steps (300).
 
 Reference returns with the defaults (first episodes of 2048 environments, one
 layout each, :meth:`BatonPass.scripted_episodes` with ``jax.random.PRNGKey(0)``)
     :meth:`BatonPass.greedy_actions` (a full-state scripted policy: eat if you can,
     else press if you can, else walk into the nearest wall; an agent with work left
-    never walks off the grid): 18.44 (20.0 foods, the cap in 99.8% of the episodes,
-    173 steps to it at the median; with the fixed layout 18.17, the cap always in
-    235 steps). The same with 10% uniformly random actions: 18.20, the cap in
-    98.7%, ended early in 0.2%. Uniformly random actions: -0.05 (0.22 foods; the
-    first agent walks out after 44 steps on average). The paper's trained MA-POCA
+    never walks off the grid): 18.41 (20.0 foods, the cap in every episode, 122
+    steps to it at the median; with the fixed layout 18.21, the cap always, in 158
+    steps). The same with 10% uniformly random actions: 18.18, the cap in 99.8%,
+    ended early in 0.2%. Uniformly random actions (``evaluate.first_episodes``):
+    0.01 (the first agent walks out after 32 steps on average). The paper's trained MA-POCA
     reaches 15 on the original. Leaving at once scores about 0, as random does: a
     local optimum a learner may fall into.
 """
@@ -148,14 +153,14 @@ from mapoca_jax.envs.grid import MOVES, uniform_index, wall_distances
 @dataclasses.dataclass(frozen=True)
 class BatonPassParams:
     max_agents: int = 6
-    size: int = 11
-    view_radius: int = 10
+    size: int = 9
+    view_radius: int = 8
     margin: int = 2
     spawn_distance: int = 2
     max_food: int = 20
     live_penalty: float = 2.5
     random_layout: bool = True
-    max_steps: int = 400
+    max_steps: int = 300
 
     def validate(self) -> None:
         core.require(self.max_agents >= 2, f"max_agents must be >= 2, got {self.max_agents}")
