@@ -9,7 +9,6 @@ curve; a sweep folder gives one curve per algorithm and hyperparameter config.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import json
 import math
@@ -20,12 +19,14 @@ from typing import Any
 
 import numpy as np
 
+from mapoca_jax import cli
+from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT
 from mapoca_jax.stats import mean_and_halfwidth
 from mapoca_jax.stats import smooth as smooth_curve
 
 Curves = dict[str, np.ndarray]  # one run: column -> [updates]
-HPARAM_COLUMNS = ("learning_rate", "ent_coef", "clip_eps", "gamma", "gae_lambda", "vf_coef")
-SHORT_NAMES = {"learning_rate": "lr"}
+HPARAM_COLUMNS = HPARAM_NAMES  # a sweep's columns of hyperparameters (mapoca_jax.config)
+SHORT_NAMES = HPARAM_SHORT  # their short labels: lr=0.0003
 AXIS_LABELS = {
     "episode_return": "episode return (team)",
     "success_rate": "success rate",
@@ -191,13 +192,8 @@ def plot_runs(
     plot_groups(load_groups(run_dirs), out, title=title, keys=keys, smooth=smooth)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, exit code 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = _Parser(prog="python -m mapoca_jax.plot", description=__doc__.splitlines()[0])
+    parser = cli.Parser(prog="python -m mapoca_jax.plot", description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", help="run folders (metrics.csv) or sweep folders (sweep.csv)")
     parser.add_argument("--out", default="curves.png")
     parser.add_argument("--title", default=None)

@@ -1,6 +1,8 @@
 """The few statistics every report of this package uses, in one place: the
-"final" value of a run, trailing-mean smoothing of a curve, and the 95%
-Student-t interval of a mean over seeds."""
+"final" value of a run, trailing-mean smoothing of a curve, and the intervals:
+the 95% Student-t interval of a mean over seeds (plots, sweeps), the normal
+interval of a mean over many episodes and Wilson's interval of a success rate
+(evaluation)."""
 
 from __future__ import annotations
 
@@ -45,3 +47,30 @@ def mean_and_halfwidth(ys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         t = student_t.ppf(0.975, np.maximum(n - 1, 1))
         half = np.where(n > 1, t * sd / np.sqrt(np.maximum(n, 1)), np.nan)
     return mean, half
+
+
+def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
+    """(mean, low, high): a 95% Student-t interval of the mean of ``values`` (NaN
+    skipped; NaN bounds for fewer than two finite values)."""
+    x = np.asarray([v for v in values if not math.isnan(v)], np.float64)
+    if x.size == 0:
+        return math.nan, math.nan, math.nan
+    mean, half = mean_and_halfwidth(x[:, None])
+    return float(mean[0]), float(mean[0] - half[0]), float(mean[0] + half[0])
+
+
+def normal_interval(x: np.ndarray, z: float = 1.96) -> tuple[float, float]:
+    """Mean of ``x [n]`` and the half-width of its normal interval ``z s / sqrt(n)``
+    (95% for the default ``z``; NaN for fewer than two values)."""
+    x = np.asarray(x, np.float64)
+    half = z * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
+    return float(x.mean()), float(half)
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson's score interval ``(low, high)`` of a success probability from
+    ``successes`` of ``n`` trials (95% for the default ``z``), clipped to [0, 1]."""
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, centre - half), min(1.0, centre + half)

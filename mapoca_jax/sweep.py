@@ -36,27 +36,13 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec
 
-from mapoca_jax import distributed
-from mapoca_jax.algos.common import HParams
-from mapoca_jax.plot import config_label
-from mapoca_jax.stats import mean_and_halfwidth, tail_mean
-from mapoca_jax.train import (
-    TrainConfig,
-    _explicit_flags,
-    _parse_env_kwargs,
-    _Parser,
-    build_parser,
-    config_from_args,
-    enable_compile_cache,
-    make_trainer,
-    preset_fields,
-    summarize,
-)
-
-HPARAM_NAMES = tuple(HParams.__dataclass_fields__)
+from mapoca_jax import cli, distributed, logger, loop, plot
+from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig, preset_fields
+from mapoca_jax.stats import t_interval, tail_mean
+from mapoca_jax.train import build_parser
+from mapoca_jax.trainer import make_trainer
 
 
 def hparams_of(config: TrainConfig, **overrides: float) -> HParams:
@@ -158,34 +144,33 @@ def train_grid(
             t0 = time.perf_counter()
 
         group_rows: list[list[dict[str, float]]] = [[] for _ in padded]
-        start = time.perf_counter()
-        done = 0
-        while done < config.num_updates:
-            n = min(log_every, config.num_updates - done)
-            tic = time.perf_counter()
-            pending = []
-            for _ in range(n):
-                rs, metrics = update(rs, hp)
-                pending.append(metrics)
-            raw = jax.device_get(jax.tree.map(lambda *x: jnp.stack(x, axis=1), *pending))  # [width, n]
-            wall = round(time.perf_counter() - start, 3)
-            steps_per_second = n * config.batch_size / (time.perf_counter() - tic)
-            for m in range(len(group)):
-                member_raw = {k: np.asarray(v[m]) for k, v in raw.items()}
-                for i, row in enumerate(summarize(member_raw, trainer.env.info_keys)):
-                    u = done + i + 1
-                    group_rows[m].append(
-                        {
-                            "update": u,
-                            "env_steps": u * config.batch_size,
-                            "wall_time": wall,
-                            "steps_per_second": steps_per_second,
-                            **row,
-                        }
-                    )
-            done += n
+
+        def collect(
+            chunk: loop.Chunk, g: int = g, group_rows: list = group_rows, n: int = len(group)
+        ) -> None:
+            steps_per_second = chunk.n * config.batch_size / chunk.seconds
+            for m in range(n):
+                member_raw = {k: v[m] for k, v in chunk.raw.items()}  # [n updates]
+                group_rows[m] += logger.chunk_rows(
+                    member_raw,
+                    trainer.env.info_keys,
+                    chunk.done,
+                    config.batch_size,
+                    chunk.wall,
+                    steps_per_second,
+                )
             if on_chunk is not None:
-                on_chunk(g * config.num_updates + done, total_updates)
+                on_chunk(g * config.num_updates + chunk.done + chunk.n, total_updates)
+
+        rs, _ = loop.run_updates(
+            update,
+            rs,
+            hp,
+            num_updates=config.num_updates,
+            log_every=log_every,
+            on_chunk=collect,
+            stack_axis=1,
+        )
         jax.block_until_ready(rs)
         train_seconds += time.perf_counter() - t0
         rows.extend(group_rows[: len(group)])
@@ -200,16 +185,6 @@ def final_value(rows: Sequence[dict[str, float]], key: str, frac: float = 0.05) 
     return tail_mean([float(r[key]) for r in rows], frac)
 
 
-def interval95(values: Sequence[float]) -> tuple[float, float, float]:
-    """(mean, low, high): a 95% Student-t interval of the mean over seeds (NaN
-    bounds for fewer than two finite values)."""
-    x = np.asarray([v for v in values if not math.isnan(v)], np.float64)
-    if x.size == 0:
-        return math.nan, math.nan, math.nan
-    mean, half = mean_and_halfwidth(x[:, None])
-    return float(mean[0]), float(mean[0] - half[0]), float(mean[0] + half[0])
-
-
 def grid_members(grid: dict[str, Sequence[float]]) -> list[dict[str, float]]:
     """The product of the hyperparameter lists, first name slowest."""
     names = list(grid)
@@ -217,14 +192,10 @@ def grid_members(grid: dict[str, Sequence[float]]) -> list[dict[str, float]]:
 
 
 # -- the command line ---------------------------------------------------------------
-_FLAGS = {  # HParams field -> its flags in the sweep (the first is the short one)
-    "learning_rate": ("--lr", "--learning-rate"),
-    "ent_coef": ("--ent-coef",),
-    "clip_eps": ("--clip-eps",),
-    "gamma": ("--gamma",),
-    "gae_lambda": ("--gae-lambda",),
-    "vf_coef": ("--vf-coef",),
-}
+def hparam_flags(name: str) -> tuple[str, ...]:
+    """A hyperparameter's flags in a sweep, the short one (``config.HPARAM_SHORT``) first."""
+    short = (f"--{HPARAM_SHORT[name]}",) if name in HPARAM_SHORT else ()
+    return (*short, cli.flag(name))
 
 
 _SWEEP_FLAGS = {"help", "env_kw", "quiet", "out", "compile_cache", "seeds", "batch"}  # besides TrainConfig's
@@ -234,7 +205,7 @@ def build_sweep_parser() -> argparse.ArgumentParser:
     """``mapoca_jax.train``'s parser, with a list for every hyperparameter and for
     ``--algo``, plus ``--seeds`` and ``--batch``."""
     train_parser = build_parser()
-    parser = _Parser(
+    parser = cli.Parser(
         prog="python -m mapoca_jax.sweep",
         description="Train a grid of hyperparameters x seeds as one vmapped program per algorithm.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
@@ -250,9 +221,9 @@ def build_sweep_parser() -> argparse.ArgumentParser:
         if action.dest not in fields | _SWEEP_FLAGS:
             action.help = argparse.SUPPRESS
     defaults = TrainConfig()
-    for name, flags in _FLAGS.items():
+    for name in HPARAM_NAMES:
         parser.add_argument(
-            *flags,
+            *hparam_flags(name),
             dest=name,
             type=float,
             nargs="+",
@@ -293,18 +264,20 @@ def sweep_configs(
     if len(set(args.algo)) != len(args.algo):
         raise ValueError(f"--algo lists an algorithm twice: {' '.join(args.algo)}")
     steps = args.num_steps if "num_steps" in given else None
-    fills = preset_fields(args.preset, args.env, _parse_env_kwargs(args.env_kw), steps)
+    fills = preset_fields(args.preset, args.env, cli.parse_env_kwargs(args.env_kw), steps)
     grid = {
         name: [fills[name]] if name in fills and name not in given else list(getattr(args, name))
         for name in HPARAM_NAMES
     }
     for name, values in grid.items():
         if len(set(values)) != len(values):
-            raise ValueError(f"{_FLAGS[name][0]} lists a value twice: {' '.join(f'{v:g}' for v in values)}")
+            raise ValueError(
+                f"{hparam_flags(name)[0]} lists a value twice: {' '.join(f'{v:g}' for v in values)}"
+            )
     bases = []
     for algo in args.algo:
         first = {name: values[0] for name, values in grid.items()}
-        base = config_from_args(
+        base = cli.config_from_args(
             argparse.Namespace(**{**vars(args), **first, "algo": algo}), {*given, *HPARAM_NAMES}
         )
         for member in grid_members(grid):
@@ -338,11 +311,11 @@ def summarize_sweep(
     seeds, best return first."""
     table = []
     for (algo, c), runs in member_rows.items():
-        ret = interval95([final_value(r, "episode_return") for r in runs])
-        suc = interval95([final_value(r, "success_rate") for r in runs])
+        ret = t_interval([final_value(r, "episode_return") for r in runs])
+        suc = t_interval([final_value(r, "success_rate") for r in runs])
         table.append(
             {
-                "label": config_label(algo, values[algo, c], swept),
+                "label": plot.config_label(algo, values[algo, c], swept),
                 "algo": algo,
                 "config": c,
                 **values[algo, c],
@@ -388,8 +361,6 @@ def run_sweep(
     """Train the grid x seeds for every base config (one algorithm each) and write
     the sweep folder; returns the summary table."""
     from tqdm import tqdm
-
-    from mapoca_jax import plot
 
     members = grid_members(grid)
     swept = [k for k, v in grid.items() if len(set(v)) > 1]
@@ -460,14 +431,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_sweep_parser()
     args = parser.parse_args(argv)
     try:
-        bases, grid, seeds = sweep_configs(args, _explicit_flags(parser, argv))
+        bases, grid, seeds = sweep_configs(args, cli.explicit_flags(parser, argv))
     except ValueError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
+        parser.fail(err)
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
     out = getattr(args, "out", None) or os.path.join("runs", f"sweep-{bases[0].env}-{stamp}")
     if os.path.exists(out) and not (os.path.isdir(out) and not os.listdir(out)):
-        parser.exit(2, f"{parser.prog}: error: {out} already exists and is not empty; choose another --out\n")
-    enable_compile_cache(getattr(args, "compile_cache", None))  # as in a single run
+        parser.fail(f"{out} already exists and is not empty; choose another --out")
+    cli.enable_compile_cache(getattr(args, "compile_cache", None))  # as in a single run
     run_sweep(bases, grid, seeds, out, batch=args.batch, quiet=args.quiet)
     return 0
 

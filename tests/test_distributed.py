@@ -25,24 +25,19 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import TINY_IPPO
 from flax import serialization
 from training_processes import flags, train_process
 
-from mapoca_jax.train import TIMING_KEYS, load_config, main, make_trainer
+from mapoca_jax.config import load_config
+from mapoca_jax.logger import TIMING_KEYS
+from mapoca_jax.train import main
+from mapoca_jax.trainer import make_trainer
 
 # Independent PPO: the sharding is the same for every algorithm, and its program
 # compiles several times faster than MA-POCA's (tests/test_reliability.py covers
 # MA-POCA's whole run, resume and determinism on one device).
-TINY = dict(
-    algo="ippo",
-    total_steps=8 * 128,
-    num_envs=8,
-    num_steps=16,
-    num_minibatches=2,
-    hidden=16,
-    num_epochs=1,
-    log_every=2,
-)
+TINY = TINY_IPPO
 EPISODE_KEYS = ("episodes", "episode_return", "episode_length", "success_rate")
 LOSS_KEYS = ("policy_loss", "value_loss", "entropy", "approx_kl")
 
@@ -152,7 +147,7 @@ def test_batch_that_does_not_divide_over_the_devices(tmp_path):
 
 SWEEP_ON_DEVICES = """
 import dataclasses, json, sys
-from mapoca_jax.train import TrainConfig
+from mapoca_jax.config import TrainConfig
 from mapoca_jax.sweep import hparams_of, train_grid
 c = TrainConfig(
     algo="ippo", total_steps=1024, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1

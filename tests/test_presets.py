@@ -9,15 +9,18 @@ import numpy as np
 import pytest
 from flax import serialization
 
-from mapoca_jax import sweep, train
+from mapoca_jax import cli, envs, sweep, train
+from mapoca_jax.cli import config_from_args
+from mapoca_jax.config import TrainConfig, load_config
 from mapoca_jax.networks import Actor, POCACritic, ValueMLP
-from mapoca_jax.train import TrainConfig, build_parser, config_from_args, load_config, make_trainer
+from mapoca_jax.train import build_parser
+from mapoca_jax.trainer import make_trainer
 
 
 def _config(argv):
     """The config a single run's command line would train with."""
     parser = build_parser()
-    config = config_from_args(parser.parse_args(argv), train._explicit_flags(parser, argv))
+    config = config_from_args(parser.parse_args(argv), cli.explicit_flags(parser, argv))
     config.validate()
     return config
 
@@ -50,7 +53,7 @@ PAPER_COMMON = dict(
 )
 def test_paper_preset_translates_agent_experiences_to_env_steps(env, agents, num_envs):
     config = _config(["--env", env, "--preset", "paper"])
-    assert train.envs.make(env).num_agents == agents
+    assert envs.make(env).num_agents == agents
     expected = dataclass_fields(TrainConfig(env=env, num_envs=num_envs, **PAPER_COMMON))
     assert dataclass_fields(config) == expected
     slots = config.batch_size * agents
@@ -108,7 +111,7 @@ def test_sweep_takes_the_preset_and_its_lists_override_it():
     parser = sweep.build_sweep_parser()
 
     def configs(argv):
-        return sweep.sweep_configs(parser.parse_args(argv), train._explicit_flags(parser, argv))
+        return sweep.sweep_configs(parser.parse_args(argv), cli.explicit_flags(parser, argv))
 
     bases, grid, _ = configs(["--preset", "paper", "--env", "baton_pass"])
     assert grid["learning_rate"] == [3e-4] and grid["ent_coef"] == [0.01]

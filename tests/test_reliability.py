@@ -13,12 +13,15 @@ import time
 import jax
 import numpy as np
 import pytest
+from conftest import TINY
 from training_processes import flags, train_process
 
-from mapoca_jax import checkpoint, envs, evaluate
-from mapoca_jax.train import TIMING_KEYS, load_config, main, make_trainer
+from mapoca_jax import checkpoint, envs, evaluate, rollout, stats
+from mapoca_jax.config import load_config
+from mapoca_jax.logger import TIMING_KEYS
+from mapoca_jax.train import main
+from mapoca_jax.trainer import make_trainer
 
-TINY = dict(total_steps=2048, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1)
 # 40 updates of 512 env steps: long enough (several seconds) to be killed mid-way.
 RESUMABLE = dict(
     total_steps=40 * 512, num_envs=16, num_steps=32, num_minibatches=2, hidden=16, num_epochs=1, log_every=1
@@ -227,18 +230,18 @@ def test_tensorboard_events_hold_the_curves_of_metrics_csv(finished_run):
 
 
 def test_wilson_interval_and_mean_interval():
-    low, high = evaluate.wilson_interval(0, 10)
+    low, high = stats.wilson_interval(0, 10)
     assert low == 0.0 and high == pytest.approx(0.2775, abs=1e-4)
-    low, high = evaluate.wilson_interval(10, 10)
+    low, high = stats.wilson_interval(10, 10)
     assert high == 1.0 and low == pytest.approx(0.7225, abs=1e-4)
-    low, high = evaluate.wilson_interval(50, 100)
+    low, high = stats.wilson_interval(50, 100)
     assert (low, high) == pytest.approx((0.4038, 0.5962), abs=1e-4)
-    mean, half = evaluate.mean_interval(np.array([1.0, 2.0, 3.0, 4.0]))
+    mean, half = stats.normal_interval(np.array([1.0, 2.0, 3.0, 4.0]))
     assert mean == 2.5 and half == pytest.approx(1.96 * np.std([1, 2, 3, 4], ddof=1) / 2)
 
 
 def test_uniform_policy_first_episodes_match_the_random_success_rate():
-    r = evaluate.first_episodes(envs.make("dungeon_escape"), jax.random.PRNGKey(0), 2048)
+    r = rollout.first_episodes(envs.make("dungeon_escape"), jax.random.PRNGKey(0), 2048)
     assert r["finished"].all()
     assert 0.004 < r["success"].mean() < 0.04  # measured 0.012 and 0.016 in two samples of 2048
 
@@ -257,8 +260,8 @@ def test_evaluate_reports_intervals_and_records_a_gif(finished_run, tmp_path, ca
         assert 1 <= r["length_mean"] <= envs.make("dungeon_escape").max_steps
     # The same policy evaluated directly agrees with the report.
     trainer, actor = evaluate.load_actor(str(finished_run))
-    direct = evaluate.first_episodes(
-        trainer.env, jax.random.PRNGKey(0), 16, evaluate.actor_policy(trainer, actor, greedy=True)
+    direct = rollout.first_episodes(
+        trainer.env, jax.random.PRNGKey(0), 16, rollout.actor_policy(trainer.actor, actor, greedy=True)
     )
     assert report["greedy"]["return_mean"] == pytest.approx(float(direct["return"].mean()))
 

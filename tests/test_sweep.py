@@ -10,12 +10,16 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import TINY_GRID
 
 from mapoca_jax import sweep
+from mapoca_jax.config import TrainConfig
+from mapoca_jax.logger import summarize
+from mapoca_jax.stats import t_interval
 from mapoca_jax.sweep import hparams_of, main, train_grid
-from mapoca_jax.train import TrainConfig, make_train, summarize
+from mapoca_jax.trainer import make_train
 
-TINY = dict(total_steps=1024, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1, layers=1)
+TINY = TINY_GRID
 CONFIG = TrainConfig(algo="ippo", prng_impl="threefry2x32", log_every=3, **TINY)
 LRS = (1e-3, 1e-6)
 SEEDS = (0, 1, 0)  # seed 0 twice: members 0 and 2 must agree exactly
@@ -113,12 +117,12 @@ def test_an_invalid_member_is_refused_before_compiling():
 def test_summary_statistics():
     rows = [{"episode_return": v} for v in (0.0, math.nan, 1.0, 2.0, 4.0, 6.0)]
     assert sweep.final_value(rows, "episode_return", frac=0.5) == pytest.approx(4.0)
-    mean, lo, hi = sweep.interval95([1.0, 2.0, 3.0, math.nan])
+    mean, lo, hi = t_interval([1.0, 2.0, 3.0, math.nan])
     assert mean == pytest.approx(2.0) and hi - mean == pytest.approx(mean - lo)
     from scipy import stats
 
     assert (lo, hi) == pytest.approx(stats.t.interval(0.95, 2, loc=2.0, scale=1.0 / math.sqrt(3)))
-    assert math.isnan(sweep.interval95([5.0])[1])
+    assert math.isnan(t_interval([5.0])[1])
 
 
 # -- the command line ---------------------------------------------------------------

@@ -8,11 +8,12 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import TINY
 
 from mapoca_jax import envs
-from mapoca_jax.train import TrainConfig, main, make_train, make_trainer, shuffle_order
-
-TINY = dict(total_steps=2048, num_envs=8, num_steps=16, num_minibatches=2, hidden=16, num_epochs=1)
+from mapoca_jax.config import TrainConfig
+from mapoca_jax.train import main
+from mapoca_jax.trainer import make_train, make_trainer, shuffle_order
 
 
 def test_train_is_one_pure_jittable_function():

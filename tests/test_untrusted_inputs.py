@@ -15,8 +15,8 @@ import pickle
 
 import pytest
 
-from mapoca_jax import checkpoint, evaluate, train
-from mapoca_jax.envs import render
+from mapoca_jax import checkpoint, evaluate, render, train
+from mapoca_jax.config import TrainConfig, config_from_dict, load_config
 
 JAXNAV_KWARGS = {"map_id": "Grid-Buffer", "map_params": {"map_size": [7, 7], "dir_path": None}}
 
@@ -40,7 +40,7 @@ def _crafted_folder(tmp_path, full_config: bool) -> tuple[str, str]:
     kwargs = json.loads(json.dumps(JAXNAV_KWARGS))
     kwargs["map_params"]["dir_path"] = str(run)
     if full_config:  # every key a real run writes, so only the environment can be refused
-        config = checkpoint.config_dict(dataclasses.replace(train.TrainConfig(), env="jaxmarl:jaxnav"))
+        config = checkpoint.config_dict(dataclasses.replace(TrainConfig(), env="jaxmarl:jaxnav"))
         config["env_kwargs"] = kwargs
     else:  # the reproduction as it was reported
         config = {"env": "jaxmarl:jaxnav", "env_kwargs": kwargs}
@@ -91,32 +91,32 @@ def test_the_payload_really_runs_when_unpickled(tmp_path):
     ],
 )
 def test_every_config_field_is_checked_by_type(field, value, message):
-    raw = checkpoint.config_dict(train.TrainConfig())
+    raw = checkpoint.config_dict(TrainConfig())
     raw[field] = value
     with pytest.raises(ValueError, match=message):
-        train.config_from_dict(raw)
+        config_from_dict(raw)
 
 
 def test_config_keys_must_be_exactly_the_fields():
-    raw = checkpoint.config_dict(train.TrainConfig())
-    assert train.config_from_dict(raw) == train.TrainConfig()
+    raw = checkpoint.config_dict(TrainConfig())
+    assert config_from_dict(raw) == TrainConfig()
     with pytest.raises(ValueError, match="unknown key.*surprise"):
-        train.config_from_dict({**raw, "surprise": 1})
+        config_from_dict({**raw, "surprise": 1})
     del raw["seed"]
     with pytest.raises(ValueError, match="missing key.*seed"):
-        train.config_from_dict(raw)
+        config_from_dict(raw)
     with pytest.raises(ValueError, match="expected a JSON object"):
-        train.config_from_dict([1, 2])
+        config_from_dict([1, 2])
 
 
 def test_a_loaded_learning_rate_must_be_finite(tmp_path):
     """JSON has no infinity, but Python's json reads ``Infinity``; validate() refuses it."""
-    raw = checkpoint.config_dict(train.TrainConfig())
+    raw = checkpoint.config_dict(TrainConfig())
     (tmp_path / "config.json").write_text(
         json.dumps(raw).replace('"learning_rate": 0.001', '"learning_rate": Infinity')
     )
     with pytest.raises(ValueError, match="learning_rate must be a finite number"):
-        train.load_config(str(tmp_path))
-    config = dataclasses.replace(train.TrainConfig(), learning_rate=float("inf"))
+        load_config(str(tmp_path))
+    config = dataclasses.replace(TrainConfig(), learning_rate=float("inf"))
     with pytest.raises(ValueError, match="learning_rate must be a finite number"):
         config.validate()

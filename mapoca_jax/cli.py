@@ -1,0 +1,117 @@
+"""What the command lines share: the parser with one-line errors (exit code 2),
+``--env-kw`` parsing, the flags of ``TrainConfig`` (built from its declaration in
+``mapoca_jax.config``), the flags actually given, and the compile-cache option."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import json
+import os
+from collections.abc import Collection, Sequence
+from typing import Any
+
+import jax
+
+from mapoca_jax.config import TrainConfig, field_help, preset_fields
+
+DEFAULT_COMPILE_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "mapoca_jax", "xla")
+
+
+class Parser(argparse.ArgumentParser):
+    """An ``ArgumentParser`` whose errors are one line, ``PROG: error: ...``, exit code 2."""
+
+    def error(self, message: str) -> None:  # one line, exit code 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+    def fail(self, err: Exception | str) -> None:
+        """Exit with ``err`` as the one-line error (exit code 2)."""
+        self.exit(2, f"{self.prog}: error: {err}\n")
+
+
+def parse_env_kwargs(items: Sequence[str]) -> tuple[tuple[str, Any], ...]:
+    """``--env-kw KEY=VALUE ...`` as ``((key, value), ...)``, each value read as
+    JSON if it is JSON (``9``, ``false``, ``[1, 2]``) and kept as text otherwise."""
+    pairs = []
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--env-kw takes KEY=VALUE, got {item!r}")
+        key, text = item.split("=", 1)
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError:
+            value = text
+        pairs.append((key, value))
+    return tuple(pairs)
+
+
+def flag(name: str) -> str:
+    """The command-line flag of a ``TrainConfig`` field: ``num_envs`` -> ``--num-envs``."""
+    return "--" + name.replace("_", "-")
+
+
+def devices_type(text: str) -> int:
+    """``--devices``: N, or 'all' (0)."""
+    if text == "all":
+        return 0
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N or 'all', got {text!r}") from None
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """A flag for every ``TrainConfig`` field (its default, type and help from the
+    declaration), ``--env-kw`` for ``env_kwargs``, and ``--compile-cache``."""
+    defaults = TrainConfig()
+    for field in dataclasses.fields(TrainConfig):
+        if not field.metadata.get("flag", True):
+            continue
+        default = getattr(defaults, field.name)
+        kind = devices_type if field.name == "devices" else type(default)
+        parser.add_argument(flag(field.name), type=kind, default=default, help=field_help(field.name))
+    parser.add_argument("--env-kw", nargs="*", default=[], metavar="KEY=VALUE", help=field_help("env_kwargs"))
+
+
+def add_compile_cache_flag(parser: argparse.ArgumentParser) -> None:
+    """``--compile-cache DIR`` (default: env ``MAPOCA_JAX_COMPILE_CACHE`` or
+    ``DEFAULT_COMPILE_CACHE``; 'off' disables); see ``enable_compile_cache``."""
+    parser.add_argument(
+        "--compile-cache",
+        metavar="DIR",
+        default=os.environ.get("MAPOCA_JAX_COMPILE_CACHE", DEFAULT_COMPILE_CACHE),
+        help="persistent XLA compilation cache, so that a second run of a config starts sooner "
+        "('off' disables; env MAPOCA_JAX_COMPILE_CACHE)",
+    )
+
+
+def enable_compile_cache(directory: str | None) -> None:
+    """Keep compiled programs in ``directory`` across processes (None or 'off': no cache)."""
+    if not directory or directory == "off":
+        return
+    jax.config.update("jax_compilation_cache_dir", directory)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def explicit_flags(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> set[str]:
+    """The destinations of the options actually given on the command line."""
+    probe = copy.deepcopy(parser)
+    for action in probe._actions:
+        action.default = argparse.SUPPRESS
+    return set(vars(probe.parse_args(argv)))
+
+
+def config_from_args(args: argparse.Namespace, given: Collection[str] = ()) -> TrainConfig:
+    """The ``TrainConfig`` of parsed flags: the preset ``args.preset`` names fills
+    in every field whose flag is not in ``given`` (the destinations of the flags
+    on the command line, :func:`explicit_flags`)."""
+    values = {
+        f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig) if f.name != "env_kwargs"
+    }
+    env_kwargs = parse_env_kwargs(args.env_kw)
+    steps = values["num_steps"] if "num_steps" in given else None
+    fills = preset_fields(values["preset"], values["env"], env_kwargs, steps)
+    values.update({k: v for k, v in fills.items() if k not in given})
+    return TrainConfig(**values, env_kwargs=env_kwargs)

@@ -1,0 +1,212 @@
+"""What a run writes as it goes: rows of metrics, ``metrics.csv``, TensorBoard
+events and the progress bar.
+
+A row is one update: ``update``, ``env_steps``, the timing columns, the episode
+means of the episodes that ended in it (``episodes``, ``episode_return``,
+``episode_length``, ``success_rate``, ``<info>_per_episode``; NaN when none
+ended) and every metric the update returned besides its episode sums (the
+columns come from the metrics dict itself, so a metric an algorithm adds is
+logged without a list to extend here). The one exception is ``loss``, the total
+``L_clip + L_critic - ent_coef * H`` of the trainer, left out (``UNLOGGED``) so
+that ``metrics.csv`` keeps the columns it has always had.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+TIMING_KEYS = ("wall_time", "steps_per_second")  # the only metrics.csv columns that vary between runs
+FIRST = ("update", "env_steps", *TIMING_KEYS)  # metrics.csv's first columns
+EPISODE_KEYS = ("episode_return", "success_rate", "episode_length")  # TensorBoard's "episode" group
+# The order metrics.csv has always given these columns; any other metric follows, sorted.
+METRIC_ORDER = (
+    "policy_loss",
+    "value_loss",
+    "baseline_loss",
+    "q_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+)
+UNLOGGED = ("loss",)  # see the module docstring
+
+
+def metric_keys(raw: dict[str, Any], info_keys: Sequence[str]) -> list[str]:
+    """The loss-side metrics among an update's outputs ``raw``: every key but the
+    episode sums (``episodes``, ``return_sum``, ``length_sum``, ``<info>_sum``)
+    and ``UNLOGGED``, in ``METRIC_ORDER`` and then sorted."""
+    sums = {"episodes", "return_sum", "length_sum", *(f"{k}_sum" for k in info_keys)}
+    keys = [k for k in raw if k not in sums and k not in UNLOGGED]
+    known = [k for k in METRIC_ORDER if k in keys]
+    return known + sorted(k for k in keys if k not in METRIC_ORDER)
+
+
+def tensorboard_keys(row: dict[str, float]) -> list[str]:
+    """The columns of ``row`` TensorBoard shows: the episode means of
+    ``EPISODE_KEYS``, the loss-side metrics and ``steps_per_second`` (not the
+    counters, ``episodes`` or the ``<info>_per_episode`` means)."""
+    skip = {*FIRST, *EPISODE_KEYS, "episodes"}
+    metrics = [k for k in row if k not in skip and not k.endswith("_per_episode")]
+    return [*(k for k in EPISODE_KEYS if k in row), *metrics, "steps_per_second"]
+
+
+def summarize(raw: dict[str, np.ndarray], info_keys: Sequence[str]) -> list[dict[str, float]]:
+    """Per-update rows from a chunk's stacked metrics (every value ``[n]``); episode
+    means are NaN for an update in which no episode ended."""
+    metrics = metric_keys(raw, info_keys)
+    rows = []
+    for u in range(len(raw["episodes"])):
+        n = float(raw["episodes"][u])
+
+        def mean(key: str, u: int = u, n: float = n) -> float:
+            return float(raw[key][u]) / n if n > 0 else math.nan
+
+        row = {
+            "episodes": n,
+            "episode_return": mean("return_sum"),
+            "episode_length": mean("length_sum"),
+            "success_rate": mean("success_sum"),
+        }
+        row.update({f"{k}_per_episode": mean(f"{k}_sum") for k in info_keys if k != "success"})
+        row.update({k: float(raw[k][u]) for k in metrics})
+        rows.append(row)
+    return rows
+
+
+def chunk_rows(
+    raw: dict[str, np.ndarray],
+    info_keys: Sequence[str],
+    done: int,
+    batch_size: int,
+    wall_time: float,
+    steps_per_second: float,
+) -> list[dict[str, float]]:
+    """The ``metrics.csv`` rows of a chunk of updates ``done + 1, done + 2, ...``
+    (``raw``: every value ``[n]``), with their counters and timing."""
+    return [
+        {
+            "update": done + i + 1,
+            "env_steps": (done + i + 1) * batch_size,
+            "wall_time": wall_time,
+            "steps_per_second": steps_per_second,
+            **row,
+        }
+        for i, row in enumerate(summarize(raw, info_keys))
+    ]
+
+
+def csv_value(key: str, value: float) -> Any:
+    """Counters as integers, everything else as Python's shortest exact float repr."""
+    return int(value) if key in ("update", "env_steps") else value
+
+
+def read_rows(path: str, upto: int) -> tuple[list[str], list[dict[str, float]]]:
+    """Header and the first ``upto`` rows of ``metrics.csv`` (a resumed run redoes the rest)."""
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        fields = list(reader.fieldnames or [])
+        rows = []
+        for row in reader:
+            if len(rows) == upto:
+                break
+            rows.append({k: float(v) if v not in ("", None) else math.nan for k, v in row.items()})
+    if len(rows) < upto or any(int(r["update"]) != i + 1 for i, r in enumerate(rows)):
+        raise ValueError(
+            f"{path} holds {len(rows)} complete rows, fewer than the checkpoint's {upto} updates"
+        )
+    return fields, rows
+
+
+def _tensorboard(out: str, purge_step: int | None) -> Any:
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:  # optional: metrics.csv has everything
+        return None
+    return SummaryWriter(logdir=out, purge_step=purge_step, flush_secs=30)
+
+
+class RunLog:
+    """The files and the progress bar of one run in folder ``out``: appends rows to
+    ``metrics.csv`` and TensorBoard (only where ``primary``) and shows progress
+    (unless ``quiet``).
+
+    ``fields`` / ``rows`` are what a resumed run keeps (``read_rows``):
+    ``metrics.csv`` is first cut back to them (the updates after the checkpoint
+    are redone) and TensorBoard's later events are purged."""
+
+    def __init__(
+        self,
+        out: str,
+        total_steps: int,
+        fields: list[str],
+        rows: list[dict[str, float]],
+        *,
+        resume: bool,
+        primary: bool,
+        quiet: bool,
+        description: str,
+    ):
+        from tqdm import tqdm
+
+        path = os.path.join(out, "metrics.csv")
+        if resume and primary:  # cut metrics.csv back to the checkpoint
+            with open(path + ".tmp", "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=fields)
+                writer.writeheader()
+                writer.writerows([{k: csv_value(k, v) for k, v in r.items()} for r in rows])
+            os.replace(path + ".tmp", path)
+        self.rows = rows
+        purge = int(rows[-1]["env_steps"]) + 1 if rows else None
+        self.tb = _tensorboard(out, purge_step=purge) if primary else None
+        self.bar = tqdm(total=total_steps, unit="step", unit_scale=True, disable=quiet)
+        self.bar.update(int(rows[-1]["env_steps"]) if rows else 0)
+        self.bar.set_description(description)
+        self.file = open(path, "a", newline="") if primary else open(os.devnull, "w")  # noqa: SIM115
+        self.writer = csv.DictWriter(self.file, fieldnames=fields) if fields else None
+
+    def write(self, new_rows: Sequence[dict[str, float]]) -> None:
+        """Append rows to ``metrics.csv`` (the header before the first) and to
+        TensorBoard, and flush both."""
+        for row in new_rows:
+            if self.writer is None:
+                fields = [*FIRST] + [k for k in row if k not in FIRST]
+                self.writer = csv.DictWriter(self.file, fieldnames=fields)
+                self.writer.writeheader()
+            self.writer.writerow({k: csv_value(k, v) for k, v in row.items()})
+            if self.tb is not None:
+                for key in tensorboard_keys(row):
+                    if math.isfinite(row[key]):
+                        group = "episode" if key in EPISODE_KEYS else "train"
+                        self.tb.add_scalar(f"{group}/{key}", row[key], row["env_steps"])
+        self.rows += new_rows
+        self.file.flush()
+        if self.tb is not None:
+            self.tb.flush()
+
+    def progress(self, steps: int) -> None:
+        """Advance the bar by ``steps`` env steps; show the recent return and success."""
+        self.bar.update(steps)
+        recent = [r for r in self.rows[-25:] if not math.isnan(r["episode_return"])]
+        if recent:
+            self.bar.set_postfix(
+                ret=f"{np.mean([r['episode_return'] for r in recent]):.3f}",
+                success=f"{np.mean([r['success_rate'] for r in recent]):.2f}",
+                sps=f"{self.rows[-1]['steps_per_second']:.0f}",
+            )
+
+    def sync(self) -> None:
+        """Flush ``metrics.csv`` to disk (before a checkpoint that refers to it)."""
+        self.file.flush()
+        os.fsync(self.file.fileno())
+
+    def close(self) -> None:
+        self.bar.close()
+        self.file.close()
+        if self.tb is not None:
+            self.tb.close()

@@ -1,0 +1,60 @@
+"""Record an episode as a GIF.
+
+    python -m mapoca_jax.render --env dungeon_escape --out episode.gif
+    python -m mapoca_jax.render --run runs/RUN_DIR --out trained.gif
+
+Without ``--run`` the agents act uniformly at random (among their available
+actions); with ``--run`` they follow the trained actor of that run's checkpoint
+(sampled, or the most likely action with ``--greedy``); ``python -m
+mapoca_jax.evaluate RUN_DIR --gif out.gif`` records a greedy episode too.
+``python -m mapoca_jax.envs.render`` is an alias of this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+
+import jax
+
+from mapoca_jax import envs
+from mapoca_jax.envs.render import save_gif
+from mapoca_jax.evaluate import load_actor
+from mapoca_jax.rollout import Policy, actor_policy, record
+
+
+def trained_policy(run_dir: str, greedy: bool = False) -> tuple[envs.Env, Policy]:
+    """The environment and the actor policy stored in ``run_dir``."""
+    trainer, actor_params = load_actor(run_dir)
+    return trainer.env, actor_policy(trainer.actor, actor_params, greedy)
+
+
+def main(argv: Sequence[str] | None = None, prog: str = "python -m mapoca_jax.render") -> int:
+    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser.add_argument("--env", default="dungeon_escape", help=f"one of: {', '.join(envs.names())}")
+    parser.add_argument("--run", help="run folder with a checkpoint: act with its trained actor")
+    parser.add_argument("--greedy", action="store_true", help="with --run: the most likely action")
+    parser.add_argument("--out", default="episode.gif")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--fps", type=int, default=6)
+    parser.add_argument("--max-frames", type=int, default=None)
+    args = parser.parse_args(argv)
+    try:
+        if args.run:
+            if not os.path.isdir(args.run):
+                raise ValueError(f"no run folder {args.run}")
+            env, policy = trained_policy(args.run, args.greedy)
+        else:
+            env, policy = envs.make(args.env), None
+    except ValueError as err:
+        parser.exit(2, f"{parser.prog}: error: {err}\n")
+    frames = record(env, jax.random.PRNGKey(args.seed), policy, args.max_frames)
+    save_gif(frames, args.out, args.fps)
+    print(f"wrote {args.out}: {len(frames)} frames")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

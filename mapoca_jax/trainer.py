@@ -1,0 +1,283 @@
+"""The trainer: rollouts, returns and PPO-style updates in one compiled program.
+
+Read top to bottom, ``make_trainer`` is the whole algorithm loop:
+
+1. ``rollout``: ``lax.scan`` over ``num_steps`` steps of ``num_envs`` vmapped
+   environments; the shared actor samples an action for every live slot
+   (``mapoca_jax.rollout.live_actions``). Then the algorithm's critic evaluates
+   what it needs (baselines, bootstrap values) on the whole segment at once, with
+   the same parameters, given the actor's action probabilities too.
+2. ``algo.targets``: lambda-returns and per-agent advantages, normalised over the
+   live (step, agent) entries of the batch.
+3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
+   ``L = L_clip + L_critic - ent_coef * H``, all inside ``lax.scan``.
+
+``make_train(config)`` returns ``train(key, hparams=None)``, the whole run as one
+pure function (``jax.jit`` it, or ``jax.vmap`` it over keys and hyperparameters).
+Everything here runs on the device; the host side of a run (chunks, logging,
+checkpoints) is ``mapoca_jax.loop`` / ``mapoca_jax.logger`` / ``mapoca_jax.train``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from mapoca_jax import algos, envs
+from mapoca_jax.algos.common import (
+    Trajectory,
+    log_prob_and_entropy,
+    masked_mean,
+    normalize,
+    ppo_policy_loss,
+    sample_categorical,
+)
+from mapoca_jax.config import HParams, TrainConfig
+from mapoca_jax.networks import Actor
+from mapoca_jax.rollout import live_actions
+
+
+@struct.dataclass
+class RunnerState:
+    """Everything that carries over from one update to the next."""
+
+    params: Any  # {"actor": ..., "critic": ...}
+    opt_state: Any
+    env_state: Any  # [B, ...]
+    obs: jax.Array  # [B, A, D]
+    active: jax.Array  # [B, A]
+    spawned: jax.Array  # [B, A] the agents of obs that are new (TimeStep.spawned)
+    action_mask: jax.Array  # [B, A, U]
+    key: jax.Array
+    episode_return: jax.Array  # [B] running team return of the current episodes
+    episode_length: jax.Array  # [B]
+    episode_info: dict[str, jax.Array]  # [B] each: info summed over the current episodes
+    update: jax.Array  # [] int32
+
+
+class Trainer(NamedTuple):
+    """The pure functions of a run: ``init(key, hp)``, ``update(state, hp)``,
+    ``run_chunk(state, hp, n)`` (n updates, metrics stacked ``[n]``) and
+    ``train(key, hp)`` (the whole run); ``rollout(state)`` (one segment with the
+    critic's outputs, as an update collects it); and the two loop bodies of an
+    update, ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone)."""
+
+    config: TrainConfig
+    env: envs.Env
+    algo: Any
+    actor: Actor
+    init: Any
+    update: Any
+    run_chunk: Any
+    train: Any
+    rollout: Any  # ``state -> (state, trajectory [T, B, ...], episode stats)``
+    rollout_step: Any  # the rollout scan's body, ``(state, None) -> (state, outputs)``
+    minibatch_step: Any  # ``((params, opt_state), (batch, targets, advantage), hp)``
+
+
+def as_key(key: jax.Array | int, impl: str) -> jax.Array:
+    """A typed PRNG key of ``impl`` from an int seed, a legacy ``uint32`` key
+    (``jax.random.PRNGKey``) or a typed key of any implementation."""
+    if isinstance(key, int):
+        return jax.random.key(key, impl=impl)
+    key = jnp.asarray(key) if not isinstance(key, jax.Array) else key
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        if str(jax.random.key_impl(key)) == impl:
+            return key
+        key = jax.random.key_data(key)
+    words = key.reshape(-1).astype(jnp.uint32)
+    typed = jax.random.key(words[0], impl=impl)
+    for w in range(1, words.shape[0]):
+        typed = jax.random.fold_in(typed, words[w])
+    return typed
+
+
+def shuffle_order(key: jax.Array, n: int) -> jax.Array:
+    """A random permutation of ``range(n)`` ``[n]``: the descending order of ``n``
+    random 30-bit keys, found with ``lax.top_k``. Each key is written as the bits of
+    a float in ``[2^-126, 4)`` (normal and finite, so the order of the floats is the
+    order of the bits). Two equal keys, about ``n^2 / 2^31`` likely per shuffle
+    (0.2% for 2048), are put in an order ``top_k`` chooses, not at random;
+    otherwise every order is equally likely. On XLA's CPU backend ``top_k`` is a
+    library call about 15x faster than the sort ``jax.random.permutation`` uses (2
+    rounds of 32-bit keys)."""
+    bits = jax.random.bits(key, (n,), jnp.uint32)
+    keys = jax.lax.bitcast_convert_type((bits >> 2) + jnp.uint32(0x00800000), jnp.float32)
+    return jax.lax.top_k(keys, n)[1]
+
+
+def make_trainer(config: TrainConfig) -> Trainer:
+    """The pure functions of a run of ``config`` (see ``Trainer``)."""
+    env = envs.make(config.env, **dict(config.env_kwargs))
+    algo = algos.make(config.algo, env, config)
+    actor = Actor(env.num_actions, hidden=config.hidden, layers=config.layers, init_scheme=config.init)
+    B, T, A = config.num_envs, config.num_steps, env.num_agents
+    M = config.batch_size // config.num_minibatches
+
+    def make_optimizer(learning_rate):
+        adam = optax.adam(learning_rate)
+        if config.max_grad_norm > 0:
+            return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+        return adam
+
+    tx = optax.inject_hyperparams(make_optimizer)(learning_rate=config.learning_rate)
+
+    def init(key: jax.Array, hp: HParams) -> RunnerState:
+        key = as_key(key, config.prng_impl)
+        k_actor, k_critic, k_env, key = jax.random.split(key, 4)
+        env_state, ts = jax.vmap(env.reset)(jax.random.split(k_env, B))
+        params = {
+            "actor": actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
+            "critic": algo.init(k_critic, ts.obs[0], jnp.zeros((A,), jnp.int32), ts.active[0]),
+        }
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.learning_rate, jnp.float32)
+        return RunnerState(
+            params=params,
+            opt_state=opt_state,
+            env_state=env_state,
+            obs=ts.obs,
+            active=ts.active,
+            spawned=ts.spawned,
+            action_mask=ts.action_mask,
+            key=key,
+            episode_return=jnp.zeros((B,), jnp.float32),
+            episode_length=jnp.zeros((B,), jnp.int32),
+            episode_info={k: jnp.zeros((B,), jnp.float32) for k in env.info_keys},
+            update=jnp.zeros((), jnp.int32),
+        )
+
+    def rollout_step(rs: RunnerState, _=None):
+        """One step of the rollout scan: the actor acts, the environments step."""
+        key, k_act, k_env = jax.random.split(rs.key, 3)
+        logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+        policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
+        sample = lambda k, obs, mask: sample_categorical(k, policy)
+        action = live_actions(sample, k_act, rs.obs, rs.action_mask, rs.active)
+        log_prob, _ = log_prob_and_entropy(logits, action)
+        env_state, ts = env.step_batch(k_env, rs.env_state, action)
+        transition = Trajectory(
+            obs=rs.obs,
+            active=rs.active,
+            spawned=rs.spawned,
+            action_mask=rs.action_mask,
+            action=action,
+            log_prob=jnp.where(rs.active, log_prob, 0.0),
+            reward=ts.reward,
+            group_reward=ts.group_reward,
+            terminated=ts.terminated,
+            truncated=ts.truncated,
+            next_active=ts.final_active,
+            next_spawned=ts.final_spawned,
+            critic={},
+        )
+        # Episode statistics, reduced to scalars at once (nothing piles up):
+        # sums over the episodes that ended at this step.
+        done = ts.done
+        episode_return = rs.episode_return + ts.group_reward + jnp.sum(ts.reward, axis=-1)
+        episode_length = rs.episode_length + 1
+        episode_info = {k: rs.episode_info[k] + v for k, v in ts.info.items()}
+        ended = lambda x: jnp.sum(jnp.where(done, x, 0))
+        stats = {
+            "episodes": jnp.sum(done),
+            "return_sum": ended(episode_return),
+            "length_sum": ended(episode_length),
+            **{f"{k}_sum": ended(v) for k, v in episode_info.items()},
+        }
+        rs = rs.replace(
+            env_state=env_state,
+            obs=ts.obs,
+            active=ts.active,
+            spawned=ts.spawned,
+            action_mask=ts.action_mask,
+            key=key,
+            episode_return=jnp.where(done, 0.0, episode_return),
+            episode_length=jnp.where(done, 0, episode_length),
+            episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
+        )
+        return rs, (transition, ts.final_obs, policy, stats)
+
+    def rollout(rs: RunnerState) -> tuple[RunnerState, Trajectory, dict]:
+        critic_params = rs.params["critic"]
+        rs, (traj, next_obs, policy, stats) = jax.lax.scan(rollout_step, rs, None, length=T)
+        # The critic's rollout outputs for the whole segment at once ([T, B, ...]),
+        # with the parameters that collected it: the same numbers as evaluating it
+        # inside the scan, in T times fewer, T times larger products.
+        current = (traj.obs, traj.action, traj.active, traj.spawned)
+        true_next = (next_obs, traj.next_active, traj.next_spawned)
+        critic_out = algo.rollout(critic_params, *current, *true_next, policy)
+        return rs, traj.replace(critic=critic_out), jax.tree.map(jnp.sum, stats)
+
+    def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
+        logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
+        log_prob, entropy = log_prob_and_entropy(logits, batch.action)
+        policy_loss, clip_fraction = ppo_policy_loss(
+            log_prob, batch.log_prob, advantage, batch.active, hp.clip_eps
+        )
+        entropy = masked_mean(entropy, batch.active)
+        critic_loss, critic_metrics = algo.critic_loss(params["critic"], batch, targets, hp)
+        total = policy_loss + critic_loss - hp.ent_coef * entropy
+        metrics = {
+            "loss": total,
+            "policy_loss": policy_loss,
+            "entropy": entropy,
+            "approx_kl": masked_mean(batch.log_prob - log_prob, batch.active),
+            "clip_fraction": clip_fraction,
+            **critic_metrics,
+        }
+        return total, metrics
+
+    def minibatch_step(carry, mb, hp: HParams):
+        """One Adam step: ``carry = (params, opt_state)``, ``mb = (batch, targets,
+        advantage)`` of one minibatch -> ``(carry, metrics)``."""
+        params, opt_state = carry
+        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, *mb, hp)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), metrics
+
+    def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
+        rs, traj, stats = rollout(rs)
+        # The algorithm may refresh statistics it keeps in its critic parameters
+        # (e.g. MAPPO's value normaliser); they reach the loss only through
+        # stop_gradient, so the optimiser leaves them as they are.
+        targets, advantage, critic_params = algo.targets(traj, hp, rs.params["critic"])
+        params = {**rs.params, "critic": critic_params}
+        advantage = normalize(advantage, traj.active)
+        flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
+
+        def epoch(carry, key):
+            permutation = shuffle_order(key, T * B)
+            shuffled = jax.tree.map(
+                lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
+            )
+
+            return jax.lax.scan(lambda carry, mb: minibatch_step(carry, mb, hp), carry, shuffled)
+
+        key, k_epochs = jax.random.split(rs.key)
+        (params, opt_state), metrics = jax.lax.scan(
+            epoch, (params, rs.opt_state), jax.random.split(k_epochs, config.num_epochs)
+        )
+        rs = rs.replace(params=params, opt_state=opt_state, key=key, update=rs.update + 1)
+        metrics = jax.tree.map(jnp.mean, metrics)
+        return rs, {**metrics, **stats}
+
+    def run_chunk(rs: RunnerState, hp: HParams, n: int) -> tuple[RunnerState, dict]:
+        return jax.lax.scan(lambda s, _: update(s, hp), rs, None, length=n)
+
+    def train(key: jax.Array, hp: HParams | None = None) -> tuple[RunnerState, dict]:
+        hp = config.hparams() if hp is None else hp
+        return run_chunk(init(key, hp), hp, config.num_updates)
+
+    return Trainer(
+        config, env, algo, actor, init, update, run_chunk, train, rollout, rollout_step, minibatch_step
+    )
+
+
+def make_train(config: TrainConfig) -> Callable[..., tuple[RunnerState, dict]]:
+    """``train(key, hparams=None) -> (final RunnerState, metrics [num_updates])``."""
+    return make_trainer(config).train
