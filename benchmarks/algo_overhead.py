@@ -19,7 +19,7 @@ import sys
 from bench_util import UpdateRunner, machine, time_in_turn, write_table
 
 from mapoca_jax import envs
-from mapoca_jax.train import TrainConfig
+from mapoca_jax.config import TrainConfig
 
 
 def main(argv=None) -> int:

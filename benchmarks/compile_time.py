@@ -41,7 +41,8 @@ if cache:
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
 sys.path.insert(0, sys.argv[4])
-from mapoca_jax.train import TrainConfig, make_trainer
+from mapoca_jax.config import TrainConfig
+from mapoca_jax.trainer import make_trainer
 t1 = time.perf_counter()
 config = TrainConfig(env=sys.argv[1], algo=sys.argv[2])
 trainer = make_trainer(config)

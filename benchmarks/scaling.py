@@ -26,7 +26,8 @@ def worker(args: argparse.Namespace) -> dict:
     import jax
 
     from mapoca_jax import distributed
-    from mapoca_jax.train import TrainConfig, make_trainer
+    from mapoca_jax.config import TrainConfig
+    from mapoca_jax.trainer import make_trainer
 
     config = TrainConfig(
         env=args.env, algo=args.algo, num_envs=args.num_envs, num_steps=args.num_steps, devices=args.worker

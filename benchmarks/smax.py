@@ -42,9 +42,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from mapoca_jax import envs
+from mapoca_jax.config import TrainConfig
 from mapoca_jax.stats import mean_and_halfwidth
 from mapoca_jax.sweep import train_grid
-from mapoca_jax.train import TrainConfig
 
 # Two-sided 95% Student-t quantiles by degrees of freedom (n - 1).
 CSV_COLUMNS = (

@@ -23,7 +23,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from bench_util import compiled_update, machine, write_table  # noqa: E402
 
-from mapoca_jax.train import TrainConfig  # noqa: E402
+from mapoca_jax.config import TrainConfig  # noqa: E402
 
 
 def measure(config: TrainConfig, warmup: int, updates: int, reps: int) -> dict[str, float]:
