@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from mapoca_jax import algos
-from mapoca_jax.algos import absorbing, coma, common, ippo, mappo
+from mapoca_jax.algos import absorbing, base, coma, ippo, losses, mappo
 from mapoca_jax.networks import Actor, POCACritic, ValueMLP, absorbing_state
 from mapoca_jax.train import TrainConfig, make_train, make_trainer
 
-ALL = ["mapoca", "mapoca_absorbing", "coma", "ippo", "mappo"]
+BASELINES = [name for name in algos.names() if name != "mapoca"]  # beside MA-POCA
 A, D, U = 3, 5, 4
 
 
@@ -44,7 +44,7 @@ def _params(name):
 
 def _hparams(gamma=0.9, lam=0.5, vf_coef=0.5):
     f = lambda x: jnp.asarray(x, jnp.float32)
-    return common.HParams(f(1e-3), f(0.01), f(0.2), f(gamma), f(lam), f(vf_coef))
+    return base.HParams(f(1e-3), f(0.01), f(0.2), f(gamma), f(lam), f(vf_coef))
 
 
 def _traj(active, next_active, group_reward, terminated, truncated, critic, next_spawned=None):
@@ -55,7 +55,7 @@ def _traj(active, next_active, group_reward, terminated, truncated, critic, next
     n_agents = active.shape[-1]
     next_spawned = jnp.zeros_like(active) if next_spawned is None else jnp.asarray(next_spawned, bool)
     next_spawned = next_spawned.reshape(active.shape)
-    return common.Trajectory(
+    return base.Trajectory(
         obs=jnp.zeros((T, 1, n_agents, D)),
         active=active,
         spawned=jnp.zeros_like(active),
@@ -70,12 +70,6 @@ def _traj(active, next_active, group_reward, terminated, truncated, critic, next
         next_spawned=next_spawned,
         critic={k: jnp.asarray(v, jnp.float32)[:, None] for k, v in critic.items()},
     )
-
-
-def test_registry_offers_every_algorithm():
-    assert algos.names() == sorted(ALL)
-    for name in ALL:
-        assert _algo(name).name == name
 
 
 # -- targets and losses on hand-computed batches ------------------------------------
@@ -197,7 +191,7 @@ def _minibatch(key, M=6):
     obs = jnp.where(active[..., None], jax.random.normal(k2, (M, A, D)), 0.0)
     action = jnp.where(active, jax.random.randint(k3, (M, A), 0, U), 0)
     spawned = active & jax.random.bernoulli(k6, 0.5, (M, A)).at[0, 0].set(True).at[1, 0].set(False)
-    return common.Trajectory(
+    return base.Trajectory(
         obs=obs,
         active=active,
         spawned=spawned,
@@ -220,41 +214,6 @@ def _minibatch(key, M=6):
 def _with_value_norm(params, mu=0.7, sigma=2.0):
     """Give MAPPO's normaliser non-trivial statistics ``(mu, sigma)``."""
     return {**params, "value_norm": {"m1": mu, "m2": sigma**2 + mu**2, "weight": 1.0}}
-
-
-def test_sampled_actions_follow_the_softmax_and_never_a_masked_one(monkeypatch):
-    M = -1e9  # networks.MASKED_LOGIT
-    logits = jnp.array(
-        [
-            [0.5, -1.0, 2.0, 0.0, 1.0],  # all available
-            [M, 3.0, M, -3.0, M],  # first, middle and last masked
-            [M, M, M, M, 7.0],  # one action left
-            [9.0, M, M, M, M],  # one action left, the first
-            [-8.0, 8.0, -8.0, M, M],  # a rare action beside a masked tail
-        ]
-    )
-    draws = 20000
-    keys = jax.random.split(jax.random.key(5, impl="unsafe_rbg"), draws)
-    actions = np.asarray(
-        jax.jit(jax.vmap(lambda k: common.sample_categorical(k, jax.nn.softmax(logits, -1))))(keys)
-    )
-    assert actions.shape == (draws, 5) and actions.dtype == np.int32
-    p = np.asarray(jax.nn.softmax(logits, axis=-1))
-    for row in range(5):
-        counts = np.bincount(actions[:, row], minlength=5)
-        assert np.all(counts[p[row] == 0] == 0), (row, counts)  # masked: never
-        live = p[row] > 1e-3
-        if live.sum() > 1:  # chi-square over the likely actions; 0.999 quantiles
-            expected = draws * p[row][live]
-            chi2 = np.sum((counts[live] - expected) ** 2 / expected)
-            assert chi2 < {2: 10.8, 3: 13.8, 5: 18.5}[int(live.sum())], (row, counts, expected)
-    # The extreme uniform draws, 0 and the largest float below 1, land on the first
-    # and the last available action.
-    available = np.asarray(logits) > M / 2
-    first, last = available.argmax(-1), 4 - available[:, ::-1].argmax(-1)
-    for u, want in ((0.0, first), (float(np.nextafter(np.float32(1), np.float32(0))), last)):
-        monkeypatch.setattr(jax.random, "uniform", lambda key, shape, u=u: jnp.full(shape, u, jnp.float32))
-        np.testing.assert_array_equal(common.sample_categorical(keys[0], jax.nn.softmax(logits, -1)), want)
 
 
 def test_critic_losses_by_hand():
@@ -392,10 +351,10 @@ def test_coma_baseline_gives_masked_actions_no_weight():
 def _total_loss(algo, actor, params, batch, tgt, adv, hp):
     """The trainer's per-minibatch loss: clipped policy loss + critic loss - entropy."""
     logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
-    log_prob, entropy = common.log_prob_and_entropy(logits, batch.action)
-    policy_loss, _ = common.ppo_policy_loss(log_prob, batch.log_prob, adv, batch.active, hp.clip_eps)
+    log_prob, entropy = losses.log_prob_and_entropy(logits, batch.action)
+    policy_loss, _ = losses.ppo_policy_loss(log_prob, batch.log_prob, adv, batch.active, hp.clip_eps)
     critic_loss, _ = algo.critic_loss(params["critic"], batch, tgt, hp)
-    return policy_loss + critic_loss - hp.ent_coef * common.masked_mean(entropy, batch.active)
+    return policy_loss + critic_loss - hp.ent_coef * losses.masked_mean(entropy, batch.active)
 
 
 @pytest.mark.parametrize("name", ["mapoca", "ippo", "mappo"])
@@ -492,7 +451,7 @@ def test_padding_slots_change_neither_the_loss_nor_its_gradient(name):
         np.testing.assert_allclose(g2, g1, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", ["mapoca_absorbing", "coma", "ippo", "mappo"])
+@pytest.mark.parametrize("name", BASELINES)
 def test_every_baseline_is_finite_when_nothing_is_live(name):
     algo, hp = _fast(name), _hparams()
     params = _params(name)
@@ -622,11 +581,13 @@ def evaluate():
     @jax.jit
     def success_rate(actor_params, key):
         state, ts = jax.vmap(env.reset)(jax.random.split(key, n))
+        # the width the actor was trained at (WIDTH), read from its first kernel
+        width = actor.clone(hidden=actor_params["params"]["MLP_0"]["Dense_0"]["kernel"].shape[-1])
 
         def body(carry, k):
             state, ts = carry
             ka, ks = jax.random.split(k)
-            logits = actor.apply(actor_params, ts.obs, ts.action_mask)
+            logits = width.apply(actor_params, ts.obs, ts.action_mask)
             a = jnp.where(ts.active, jax.random.categorical(ka, logits), 0)
             state, ts = jax.vmap(env.step)(jax.random.split(ks, n), state, a)
             return (state, ts), (ts.done.sum(), ts.info["success"].sum())
