@@ -34,7 +34,7 @@ MASKED_LOGIT = -1e9  # logit of an unavailable action: finite, so no NaN anywher
 MASKED_SCORE = -1e6  # attention score of a masked key (ML-Agents' choice)
 # From this many agent slots the critic mixes its counterfactual sets in O(A^2 H)
 # (ResidualSelfAttention.counterfactual_and_value); below it the O(A^3 H) einsum of
-# ResidualSelfAttention.sets is faster on CPU (measured crossover between 12 and 20).
+# ResidualSelfAttention.sets is faster on CPU (the measured crossover: benchmarks/README.md).
 LEAVE_ONE_OUT_FROM = 16
 
 
@@ -42,15 +42,15 @@ LEAVE_ONE_OUT_FROM = 16
 def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
     """``x [..., K] @ w [K, N]``, with a backward pass that runs faster on XLA's CPU
     backend: the weight gradient ``x^T g`` contracts the batch axis, which XLA's CPU
-    dot emitter does about 3x slower than a product of the same size contracting
-    the feature axis, unless one operand is first written out transposed (on CPU an
-    optimisation barrier keeps XLA from folding the transpose back into the
-    product). The narrower of ``x [M, K]`` and ``g [M, N]`` is the one transposed:
-    ``(g^T x)^T`` for a layer with fewer outputs than inputs (a value or policy
-    head), ``x^T g`` for one with more (an encoder of observations); a square
-    layer's product is left to XLA, which was faster there (IPPO's update at the
-    peer-comparison settings 32.3 -> 30.6 ms). Same values as ``x @ w`` and its
-    usual gradient, up to float rounding."""
+    dot emitter does several times slower than a product of the same size
+    contracting the feature axis, unless one operand is first written out
+    transposed (on CPU an optimisation barrier keeps XLA from folding the transpose
+    back into the product). The narrower of ``x [M, K]`` and ``g [M, N]`` is the one
+    transposed: ``(g^T x)^T`` for a layer with fewer outputs than inputs (a value or
+    policy head), ``x^T g`` for one with more (an encoder of observations); a square
+    layer's product is left to XLA, which was faster there (the figures:
+    benchmarks/README.md). Same values as ``x @ w`` and its usual gradient, up to
+    float rounding."""
     return x @ w
 
 
@@ -386,20 +386,14 @@ class ResidualSelfAttention(nn.Module):
         members = counterfactual_sets(A)[:, :, None]
         return _layer_norm(out + jnp.where(members, h[..., None, :A, :], h[..., None, A:, :]))
 
-    def counterfactual(self, own: jax.Array, other: jax.Array, mask: jax.Array) -> jax.Array:
-        """The attention of ``A`` sets at once: set ``j`` holds ``own[j]`` and
-        ``other[i]`` for ``i != j``. ``own, other [..., A, H]``, ``mask [..., A]`` ->
-        ``[..., A (set), A (entity), H]``; equal to calling the block on each set."""
-        return self.sets(own, other, np.eye(own.shape[-2], dtype=bool), mask)
-
 
 class POCACritic(nn.Module):
     """The MA-POCA critic: group value and per-agent counterfactual baselines.
 
     ``obs [..., A, D]``, ``actions [..., A] int``, ``active [..., A] bool`` ->
-    ``(value [...], baseline [..., A])``. Set ``with_baseline=False`` for the value
-    alone (used to bootstrap from final observations). Entries of ``baseline`` for
-    inactive agents are finite but meaningless.
+    ``(value [...], baseline [..., A])``; :meth:`value` gives the value alone (used
+    to bootstrap from final observations). Entries of ``baseline`` for inactive
+    agents are finite but meaningless.
 
     ``max_agents`` fixes the normalisation of the live-agent count, so that padding
     a batch with more inactive slots changes neither output.
@@ -436,12 +430,8 @@ class POCACritic(nn.Module):
         g = nn.swish(self.obs_encoder(obs))
         return self._readout(self.attention(g, active), active)
 
-    def __call__(
-        self, obs: jax.Array, actions: jax.Array, active: jax.Array, with_baseline: bool = True
-    ) -> tuple[jax.Array, jax.Array | None]:
+    def __call__(self, obs: jax.Array, actions: jax.Array, active: jax.Array) -> tuple[jax.Array, jax.Array]:
         g = nn.swish(self.obs_encoder(obs))  # [..., A, H]
-        if not with_baseline:
-            return self._readout(self.attention(g, active), active), None
         A = obs.shape[-2]
         onehot = jax.nn.one_hot(actions, self.num_actions, dtype=obs.dtype)
         f = nn.swish(self.obs_action_encoder(jnp.concatenate([obs, onehot], axis=-1)))  # [..., A, H]
