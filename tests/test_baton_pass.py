@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mapoca_jax import envs
-from mapoca_jax.algos import common, ippo
+from mapoca_jax.algos import base, ippo
 from mapoca_jax.envs.baton_pass import BatonPassState
 
 NOOP, UP, DOWN, LEFT, RIGHT = range(5)
@@ -349,7 +349,7 @@ def test_a_slot_refilled_in_the_step_its_agent_left_ends_that_agents_own_return(
     assert list(np.asarray(ts.final_spawned)) == [False] * (A - 1) + [True]
     obs, active, mask = jitted(ENV, "observe")(s)
     one = lambda x: jnp.asarray(x)[None, None]  # [T = 1, B = 1, ...]
-    traj = common.Trajectory(
+    traj = base.Trajectory(
         obs=one(obs),
         active=one(active),
         spawned=one(jnp.zeros((A,), bool)),  # the agents of s have lived a while

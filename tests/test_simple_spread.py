@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mapoca_jax.envs import core
+from mapoca_jax import envs
 from mapoca_jax.envs import simple_spread as ss
 
 
@@ -42,13 +42,13 @@ def _rollout_fn(params, num_envs: int, steps: int):
 
 
 def test_registered_with_reference_sizes():
-    env = core.make("simple_spread")
-    assert "simple_spread" in core.names()
+    env = envs.make("simple_spread")
+    assert "simple_spread" in envs.names()
     assert (env.num_agents, env.num_landmarks, env.num_actions, env.obs_dim) == (3, 3, 5, 18)
     assert env.max_steps == 25
     assert env.info_keys == ("success", "occupied", "collisions", "landmark_distance")
-    assert core.make("simple_spread", num_agents=5).obs_dim == 4 + 10 + 16
-    assert core.make("simple_spread", num_agents=2, num_landmarks=4).obs_dim == 4 + 8 + 4
+    assert envs.make("simple_spread", num_agents=5).obs_dim == 4 + 10 + 16
+    assert envs.make("simple_spread", num_agents=2, num_landmarks=4).obs_dim == 4 + 8 + 4
 
 
 @pytest.mark.parametrize(
@@ -57,11 +57,11 @@ def test_registered_with_reference_sizes():
 )
 def test_invalid_parameters_rejected(overrides):
     with pytest.raises(ValueError):
-        core.make("simple_spread", **overrides)
+        envs.make("simple_spread", **overrides)
 
 
 def test_shapes_and_dtypes_under_jit_and_vmap():
-    env = core.make("simple_spread")
+    env = envs.make("simple_spread")
     B, A, D, U = 8, 3, 18, 5
     state, ts = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), B))
     actions = jnp.zeros((B, A), jnp.int32)
@@ -95,7 +95,7 @@ def test_shapes_and_dtypes_under_jit_and_vmap():
     seed=st.integers(0, 2**31 - 1),
 )
 def test_rollout_properties(num_agents, local_ratio, seed):
-    env = core.make("simple_spread", num_agents=num_agents, local_ratio=local_ratio)
+    env = envs.make("simple_spread", num_agents=num_agents, local_ratio=local_ratio)
     T, B = 60, 16
     ts0, ts, time = _rollout(env, jax.random.PRNGKey(seed), B, T)
     obs, final_obs = np.asarray(ts.obs), np.asarray(ts.final_obs)
@@ -130,7 +130,7 @@ def test_rollout_properties(num_agents, local_ratio, seed):
 
 
 def test_observation_layout():
-    env = core.make("simple_spread", num_agents=4, num_landmarks=2)
+    env = envs.make("simple_spread", num_agents=4, num_landmarks=2)
     key = jax.random.PRNGKey(3)
     state, _ = env.reset(key)
     state = state.replace(agent_vel=jax.random.normal(key, (4, 2)))
@@ -147,7 +147,7 @@ def test_observation_layout():
 def test_free_agent_physics():
     """A lone agent pushing +x: position moves with the old velocity, then
     v <- 0.75 v + 0.5 (accel 5, dt 0.1, damping 0.25, mass 1)."""
-    env = core.make("simple_spread", num_agents=1)
+    env = envs.make("simple_spread", num_agents=1)
     state, _ = env.reset(jax.random.PRNGKey(0))
     x, v = float(state.agent_pos[0, 0]), 0.0
     step = jax.jit(env.step)
@@ -165,7 +165,7 @@ def test_free_agent_physics():
 
 
 def test_contact_pushes_overlapping_agents_apart_and_costs_reward():
-    env = core.make("simple_spread", num_agents=2, num_landmarks=1)
+    env = envs.make("simple_spread", num_agents=2, num_landmarks=1)
     state = ss.SpreadState(
         agent_pos=jnp.array([[-0.05, 0.0], [0.05, 0.0]]),
         agent_vel=jnp.zeros((2, 2)),
@@ -184,7 +184,7 @@ def test_contact_pushes_overlapping_agents_apart_and_costs_reward():
 
 
 def test_auto_reset_after_25_steps():
-    env = core.make("simple_spread")
+    env = envs.make("simple_spread")
     state, _ = env.reset(jax.random.PRNGKey(0))
     step = jax.jit(env.step)
     for t in range(1, 26):
@@ -196,7 +196,7 @@ def test_auto_reset_after_25_steps():
 
 
 def test_deterministic_for_a_key():
-    env = core.make("simple_spread")
+    env = envs.make("simple_spread")
     a = _rollout(env, jax.random.PRNGKey(5), 16, 60)
     b = _rollout(env, jax.random.PRNGKey(5), 16, 60)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
@@ -204,7 +204,7 @@ def test_deterministic_for_a_key():
 
 
 def test_render():
-    env = core.make("simple_spread")
+    env = envs.make("simple_spread")
     state, _ = env.reset(jax.random.PRNGKey(0))
     img = env.render(state)
     assert img.shape == (400, 400, 3) and img.dtype == np.uint8
@@ -219,7 +219,7 @@ def test_render():
 def test_landmark_distance_converts_the_team_reward_to_the_sum_over_agents():
     """``sum_i r_i`` (JaxMARL's per-agent rewards summed) equals the team reward minus
     ``(N - 1)(1 - local_ratio)`` times the step's ``landmark_distance``."""
-    env = core.make("simple_spread")
+    env = envs.make("simple_spread")
     N, ratio = env.num_agents, env.params.local_ratio
     state, _ = env.reset(jax.random.PRNGKey(3))
     step = jax.jit(env.step)

@@ -16,14 +16,14 @@ import pytest
 
 jaxmarl = pytest.importorskip("jaxmarl")
 
-from mapoca_jax.envs import core  # noqa: E402
+from mapoca_jax import envs  # noqa: E402
 from mapoca_jax.envs.simple_spread import SpreadState  # noqa: E402
 
 ATOL = 1e-5
 
 
 def _envs(n: int):
-    ours = core.make("simple_spread", num_agents=n)
+    ours = envs.make("simple_spread", num_agents=n)
     theirs = jaxmarl.make("MPE_simple_spread_v3", num_agents=n, num_landmarks=n)
     return ours, theirs
 

@@ -148,6 +148,7 @@ from flax import struct
 
 from mapoca_jax.envs import core
 from mapoca_jax.envs.grid import MOVES, uniform_index, wall_distances
+from mapoca_jax.envs.registry import register
 
 
 @dataclasses.dataclass(frozen=True)
@@ -450,4 +451,4 @@ class BatonPass(core.Env):
         return img
 
 
-core.register("baton_pass", BatonPass, BatonPassParams())
+register("baton_pass", BatonPass, BatonPassParams())

@@ -31,16 +31,15 @@ A task subclasses :class:`Env` and writes three functions of its own state:
 ``_reset(key) -> state``, ``_transition(key, state, actions) -> Transition`` and
 ``_observe(state) -> (obs, active, action_mask)``. A task in which agents appear
 mid-episode reports them in ``Transition.spawned``; the rest leave it unset (no
-agent created). Its parameters are a frozen dataclass validated by :func:`make`.
+agent created). Its parameters are a frozen dataclass validated by
+:func:`mapoca_jax.envs.registry.make`, where the task registers itself.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import numbers
-from collections.abc import Callable
 from typing import Any, ClassVar
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,6 +151,7 @@ class Env:
             final_spawned=active,
             info={k: jnp.zeros((), jnp.float32) for k in self.info_keys},
         )
+        self._check_shapes(ts)
         return state, ts
 
     def step(self, key: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, TimeStep]:
@@ -206,6 +206,7 @@ class Env:
             final_spawned=spawned,
             info={k: jnp.asarray(tr.info[k], jnp.float32) for k in self.info_keys},
         )
+        self._check_shapes(ts)
         return tr.state, ts
 
     def observe(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -215,6 +216,14 @@ class Env:
     def render(self, state: Any) -> np.ndarray:
         """An RGB frame ``[H, W, 3] uint8`` of the arena (host-side, not jittable)."""
         raise NotImplementedError(f"{self.name} has no renderer")
+
+    def _check_shapes(self, ts: TimeStep) -> None:
+        # The slot contract's shapes, checked when traced (no cost in the compiled step).
+        A, D, U = self.num_agents, self.obs_dim, self.num_actions
+        chex.assert_shape((ts.obs, ts.final_obs), (A, D))
+        chex.assert_shape((ts.active, ts.spawned, ts.reward, ts.final_active, ts.final_spawned), (A,))
+        chex.assert_shape(ts.action_mask, (A, U))
+        chex.assert_shape((ts.group_reward, ts.terminated, ts.truncated), ())
 
     def _observe_masked(self, state: Any) -> tuple[jax.Array, jax.Array, jax.Array]:
         # Enforce the slot contract once for every task: inactive slots see zeros
@@ -229,20 +238,13 @@ class Env:
         return f"{type(self).__name__}({self.params})"
 
 
-# -- registry ------------------------------------------------------------------------
-_REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
-
-# Names with this prefix are JaxMARL environments (``jaxmarl:SMAX``), built by
-# :mod:`mapoca_jax.envs.jaxmarl_adapter` with the keyword arguments of ``jaxmarl.make``.
-JAXMARL_PREFIX = "jaxmarl:"
-
-
 def split_keys(key: jax.Array, shape: tuple[int, ...]) -> jax.Array:
     """``jax.random.split(key, shape)``, except for ``unsafe_rbg`` keys, whose keys
     are the next words of the generator's output instead. That key type's own split
-    draws ten times the words it keeps (every tenth) and cost 33 us for 128 keys on
-    CPU, against 2.8 us here; neither way carries an independence guarantee for it.
-    (For ``threefry2x32`` and ``rbg`` keys the split is the cheaper, and is kept.)"""
+    draws ten times the words it keeps (every tenth), and is the slower (the
+    figures: benchmarks/README.md); neither way carries an independence guarantee
+    for it. (For ``threefry2x32`` and ``rbg`` keys the split is the cheaper, and is
+    kept.)"""
     typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
     if not typed or str(jax.random.key_impl(key)) != "unsafe_rbg":
         return jax.random.split(key, shape)
@@ -266,74 +268,8 @@ def _restart_where(done: jax.Array, fresh: Any, fresh_view: tuple, state: Any, t
     )
 
 
-def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
-    """Add a task under ``name`` with its default (frozen dataclass) parameters."""
-    _REGISTRY[name] = (env_cls, default_params)
-
-
-def names() -> list[str]:
-    """The names of the package's own environments, sorted (:func:`make` also takes
-    ``jaxmarl:NAME`` for any JaxMARL environment)."""
-    return sorted(_REGISTRY)
-
-
-def default_params(name: str) -> Any:
-    if name.startswith(JAXMARL_PREFIX):
-        from mapoca_jax.envs import jaxmarl_adapter
-
-        return jaxmarl_adapter.default_params(name[len(JAXMARL_PREFIX) :])
-    if name not in _REGISTRY:
-        raise ValueError(
-            f"unknown environment {name!r}; choose one of: {', '.join(names())}, "
-            f"or {JAXMARL_PREFIX}NAME for a JaxMARL environment (e.g. {JAXMARL_PREFIX}HeuristicEnemySMAX)"
-        )
-    return _REGISTRY[name][1]
-
-
-def make(name: str, **overrides: Any) -> Env:
-    """Build the environment ``name`` with parameters ``overrides``.
-
-    ``jaxmarl:NAME`` wraps JaxMARL's ``NAME`` (``overrides`` are the keyword
-    arguments of ``jaxmarl.make``; see :mod:`mapoca_jax.envs.jaxmarl_adapter`).
-    Raises ``ValueError`` naming the valid choices for an unknown environment or
-    parameter, and the rule broken for an invalid value.
-    """
-    if name.startswith(JAXMARL_PREFIX):
-        from mapoca_jax.envs import jaxmarl_adapter
-
-        return jaxmarl_adapter.make(name[len(JAXMARL_PREFIX) :], **overrides)
-    params = default_params(name)
-    fields = {f.name for f in dataclasses.fields(params)}
-    unknown = sorted(set(overrides) - fields)
-    if unknown:
-        raise ValueError(
-            f"unknown parameter(s) {', '.join(unknown)} for environment {name!r}; "
-            f"valid: {', '.join(sorted(fields))}"
-        )
-    for key, value in list(overrides.items()):
-        overrides[key] = _coerce(name, key, value, type(getattr(params, key)))
-    params = dataclasses.replace(params, **overrides)
-    check = getattr(params, "validate", None)
-    if check is not None:
-        check()
-    return _REGISTRY[name][0](params)
-
-
-def _coerce(env: str, key: str, value: Any, expected: type) -> Any:
-    """``value`` as the parameter's type (numpy scalars welcome), or ValueError."""
-    ok = {
-        bool: isinstance(value, bool | np.bool_),
-        int: isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_),
-        float: isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_),
-    }.get(expected, True)
-    if not ok:
-        raise ValueError(
-            f"parameter {key!r} of environment {env!r} must be {expected.__name__}, got {value!r}"
-        )
-    return expected(value) if expected in (bool, int, float) else value
-
-
 def require(condition: bool, message: str) -> None:
-    """Raise ``ValueError(message)`` unless ``condition`` (for parameter checks)."""
+    """Raise ``ValueError(message)`` unless ``condition`` (for the parameter checks
+    of a task's ``validate``)."""
     if not condition:
         raise ValueError(message)

@@ -103,6 +103,7 @@ from flax import struct
 
 from mapoca_jax.envs import core
 from mapoca_jax.envs.grid import MOVES, uniform_index, wall_distances
+from mapoca_jax.envs.registry import register
 
 
 @dataclasses.dataclass(frozen=True)
@@ -419,8 +420,8 @@ def episode_outcomes(env: DungeonEscape, key: jax.Array, num_episodes: int, scri
     return jax.lax.while_loop(playing, step, (state, no, out, key))[2]
 
 
-core.register("dungeon_escape", DungeonEscape, DungeonParams())
-core.register(
+register("dungeon_escape", DungeonEscape, DungeonParams())
+register(
     "dungeon_escape_hard",
     DungeonEscape,
     DungeonParams(

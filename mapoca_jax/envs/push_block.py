@@ -106,6 +106,7 @@ from flax import struct
 
 from mapoca_jax.envs import core
 from mapoca_jax.envs.grid import MOVES, wall_distances
+from mapoca_jax.envs.registry import register
 
 UP = 1
 
@@ -399,4 +400,4 @@ def heuristic_actions(env: PushBlock, key: jax.Array, state: PushBlockState) -> 
     return jnp.where(push, dirs[d], walk).astype(jnp.int32)
 
 
-core.register("push_block", PushBlock, PushBlockParams())
+register("push_block", PushBlock, PushBlockParams())

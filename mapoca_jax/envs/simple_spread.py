@@ -84,6 +84,7 @@ import numpy as np
 from flax import struct
 
 from mapoca_jax.envs import core
+from mapoca_jax.envs.registry import register
 
 # The reference physics (JaxMARL ``mpe/default_params.py`` and ``simple.py``).
 DT = 0.1
@@ -262,4 +263,4 @@ class SimpleSpread(core.Env):
         return img
 
 
-core.register("simple_spread", SimpleSpread, SpreadParams())
+register("simple_spread", SimpleSpread, SpreadParams())

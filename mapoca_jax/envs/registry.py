@@ -1,0 +1,93 @@
+"""The environment registry: every task registers itself here at import.
+
+``register(name, cls, default_params)`` adds a task (its module calls it at the
+bottom); ``make(name, **overrides)`` builds one, checking the overrides against the
+parameters' dataclass and calling its ``validate``;
+``names()`` lists them. ``make("jaxmarl:NAME", **kwargs)`` wraps a JaxMARL
+environment through :mod:`mapoca_jax.envs.jaxmarl_adapter` (optional extra), the
+only adapter this module knows; :mod:`mapoca_jax.envs.core` knows none.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import numbers
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from mapoca_jax.envs.core import Env
+
+_REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
+
+# Names with this prefix are JaxMARL environments (``jaxmarl:SMAX``), built by
+# :mod:`mapoca_jax.envs.jaxmarl_adapter` with the keyword arguments of ``jaxmarl.make``.
+JAXMARL_PREFIX = "jaxmarl:"
+
+
+def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
+    """Add a task under ``name`` with its default (frozen dataclass) parameters."""
+    _REGISTRY[name] = (env_cls, default_params)
+
+
+def names() -> list[str]:
+    """The names of the package's own environments, sorted (:func:`make` also takes
+    ``jaxmarl:NAME`` for any JaxMARL environment)."""
+    return sorted(_REGISTRY)
+
+
+def default_params(name: str) -> Any:
+    if name.startswith(JAXMARL_PREFIX):
+        from mapoca_jax.envs import jaxmarl_adapter
+
+        return jaxmarl_adapter.default_params(name[len(JAXMARL_PREFIX) :])
+    if name not in _REGISTRY:
+        raise ValueError(
+            f"unknown environment {name!r}; choose one of: {', '.join(names())}, "
+            f"or {JAXMARL_PREFIX}NAME for a JaxMARL environment (e.g. {JAXMARL_PREFIX}HeuristicEnemySMAX)"
+        )
+    return _REGISTRY[name][1]
+
+
+def make(name: str, **overrides: Any) -> Env:
+    """Build the environment ``name`` with parameters ``overrides``.
+
+    ``jaxmarl:NAME`` wraps JaxMARL's ``NAME`` (``overrides`` are the keyword
+    arguments of ``jaxmarl.make``; see :mod:`mapoca_jax.envs.jaxmarl_adapter`).
+    Raises ``ValueError`` naming the valid choices for an unknown environment or
+    parameter, and the rule broken for an invalid value.
+    """
+    if name.startswith(JAXMARL_PREFIX):
+        from mapoca_jax.envs import jaxmarl_adapter
+
+        return jaxmarl_adapter.make(name[len(JAXMARL_PREFIX) :], **overrides)
+    params = default_params(name)
+    fields = {f.name for f in dataclasses.fields(params)}
+    unknown = sorted(set(overrides) - fields)
+    if unknown:
+        raise ValueError(
+            f"unknown parameter(s) {', '.join(unknown)} for environment {name!r}; "
+            f"valid: {', '.join(sorted(fields))}"
+        )
+    for key, value in list(overrides.items()):
+        overrides[key] = _coerce(name, key, value, type(getattr(params, key)))
+    params = dataclasses.replace(params, **overrides)
+    check = getattr(params, "validate", None)
+    if check is not None:
+        check()
+    return _REGISTRY[name][0](params)
+
+
+def _coerce(env: str, key: str, value: Any, expected: type) -> Any:
+    """``value`` as the parameter's type (numpy scalars welcome), or ValueError."""
+    ok = {
+        bool: isinstance(value, bool | np.bool_),
+        int: isinstance(value, numbers.Integral) and not isinstance(value, bool | np.bool_),
+        float: isinstance(value, numbers.Real) and not isinstance(value, bool | np.bool_),
+    }.get(expected, True)
+    if not ok:
+        raise ValueError(
+            f"parameter {key!r} of environment {env!r} must be {expected.__name__}, got {value!r}"
+        )
+    return expected(value) if expected in (bool, int, float) else value
