@@ -63,6 +63,36 @@ def stack(trees: Sequence) -> object:
     return jax.tree.map(lambda *x: jnp.stack(x), *trees)
 
 
+def _checked_grid(
+    config: TrainConfig, hparams: Sequence[HParams], seeds: Sequence[int], batch: int | None
+) -> TrainConfig:
+    """``config`` on one device, once every member of the grid is checked (``ValueError``)."""
+    if not hparams or not seeds:
+        raise ValueError("a grid needs at least one hyperparameter set and one seed")
+    if batch is not None and batch < 1:
+        raise ValueError(f"batch must be a positive integer, got {batch}")
+    single = dataclasses.replace(config, devices=1)  # in a sweep, devices split the members
+    single.validate()
+    for h in hparams:
+        dataclasses.replace(single, **hparam_values(h)).validate()
+    devices = distributed.device_count(config.devices)
+    if devices > jax.device_count():
+        raise ValueError(f"devices: {devices} asked for, {jax.device_count()} available")
+    return single
+
+
+def _vmapped(trainer: Any, devices: int) -> tuple[Any, Any]:
+    """The trainer's ``init`` and ``update`` vmapped over members and jitted, the
+    member axis of every array split over ``devices`` devices (unless 1)."""
+    mesh = distributed.make_mesh(devices)
+    if mesh is None:
+        return jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.update))
+    members_split = NamedSharding(mesh, PartitionSpec("data"))
+    init = jax.jit(jax.vmap(trainer.init), in_shardings=members_split, out_shardings=members_split)
+    update = jax.jit(jax.vmap(trainer.update), in_shardings=members_split, out_shardings=members_split)
+    return init, update
+
+
 def train_grid(
     config: TrainConfig,
     hparams: Sequence[HParams],
@@ -101,17 +131,8 @@ def train_grid(
     ``on_chunk(updates_done, num_updates)`` is called after every fetched chunk
     (for progress bars); with several groups both count over all groups.
     """
-    if not hparams or not seeds:
-        raise ValueError("a grid needs at least one hyperparameter set and one seed")
-    if batch is not None and batch < 1:
-        raise ValueError(f"batch must be a positive integer, got {batch}")
-    single = dataclasses.replace(config, devices=1)  # in a sweep, devices split the members
-    single.validate()
-    for h in hparams:
-        dataclasses.replace(single, **hparam_values(h)).validate()
+    single = _checked_grid(config, hparams, seeds, batch)
     devices = distributed.device_count(config.devices)
-    if devices > jax.device_count():
-        raise ValueError(f"devices: {devices} asked for, {jax.device_count()} available")
     trainer = make_trainer(single)
     members = [(h, s) for h in hparams for s in seeds]
     width = min(batch or len(members), len(members))
@@ -120,15 +141,7 @@ def train_grid(
     log_every = log_every or config.log_every
     total_updates = len(groups) * config.num_updates
 
-    mesh = distributed.make_mesh(config.devices)
-    if mesh is None:
-        init, vmapped_update = jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.update))
-    else:  # the member axis of every array is split over the devices
-        members_split = NamedSharding(mesh, PartitionSpec("data"))
-        init = jax.jit(jax.vmap(trainer.init), in_shardings=members_split, out_shardings=members_split)
-        vmapped_update = jax.jit(
-            jax.vmap(trainer.update), in_shardings=members_split, out_shardings=members_split
-        )
+    init, vmapped_update = _vmapped(trainer, config.devices)
     update = None
     compile_seconds = train_seconds = 0.0
     rows: list[list[dict[str, float]]] = []
