@@ -270,9 +270,9 @@ def test_every_agent_is_spawned_at_reset_and_none_within_an_episode(case):
 
 @needs_jaxmarl
 def test_keyword_arguments_as_the_command_line_gives_them():
-    from mapoca_jax import train
+    from mapoca_jax import cli, config
 
-    kwargs = dict(train._parse_env_kwargs(["scenario=2s3z", "max_steps=50", "see_enemy_actions=false"]))
+    kwargs = dict(cli.parse_env_kwargs(["scenario=2s3z", "max_steps=50", "see_enemy_actions=false"]))
     env = envs.make("jaxmarl:HeuristicEnemySMAX", **kwargs)
     assert env.num_agents == 5 and env.max_steps == 51 and env.inner.see_enemy_actions is False
     assert env.action_counts == (10,) * 5  # 5 moves + 5 enemies
@@ -280,8 +280,7 @@ def test_keyword_arguments_as_the_command_line_gives_them():
     env = envs.make("jaxmarl:SMAX", scenario="3m", unit_type_health=health)
     assert isinstance(env.inner.unit_type_health, jax.Array)
     np.testing.assert_array_equal(env.inner.unit_type_health, health)
-    config = train.TrainConfig(env="jaxmarl:HeuristicEnemySMAX", env_kwargs=(("scenario", "3m"),))
-    config.validate()
+    config.TrainConfig(env="jaxmarl:HeuristicEnemySMAX", env_kwargs=(("scenario", "3m"),)).validate()
     # heterogeneous observation and action sizes are padded to the largest
     env = envs.make("jaxmarl:MPE_simple_speaker_listener_v4")
     sizes = {env.inner.observation_space(a).shape[0] for a in env.agents}
@@ -354,3 +353,23 @@ def test_environments_outside_the_allow_list_are_refused_before_jaxmarl_builds_t
 def test_keyword_values_must_be_plain_data(kwargs, message):
     with pytest.raises(ValueError, match=message):
         envs.make("jaxmarl:SMAX", **kwargs)
+
+
+@needs_jaxmarl
+def test_importing_jaxmarl_leaves_the_callers_streams_alone():
+    """JaxMARL's import resets sys.stdout/sys.stderr to the process's originals; the
+    adapter puts back whatever was in place (here: buffers), in a fresh process where
+    the adapter is the first to import jaxmarl."""
+    import subprocess
+
+    code = (
+        "import io, sys\n"
+        "out, err = io.StringIO(), io.StringIO()\n"
+        "sys.stdout, sys.stderr = out, err\n"
+        "from mapoca_jax import envs\n"
+        "envs.make('jaxmarl:MPE_simple_spread_v3')\n"
+        "same = sys.stdout is out and sys.stderr is err\n"
+        "sys.__stdout__.write('kept' if same else 'lost')\n"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.stdout.strip().endswith("kept"), (result.stdout, result.stderr[-500:])

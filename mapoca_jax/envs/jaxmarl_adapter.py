@@ -88,6 +88,7 @@ import importlib
 import inspect
 import math
 import numbers
+import sys
 from typing import Any
 
 import jax
@@ -119,7 +120,14 @@ class JaxMARLState:
 
 
 def _import_jaxmarl(env_id: str):
-    """``jaxmarl``, or a one-line ``ValueError`` with the install command."""
+    """``jaxmarl``, or a one-line ``ValueError`` with the install command.
+
+    JaxMARL's import silences its brax module by pointing ``sys.stdout`` and
+    ``sys.stderr`` at ``os.devnull`` and then resets them to the process's original
+    streams (``sys.__stderr__``), not to the ones in place before: whatever had
+    redirected them (pytest's capture, a caller's log file) would lose them. The
+    streams are put back as they were."""
+    streams = sys.stdout, sys.stderr
     try:
         return importlib.import_module("jaxmarl")
     except ImportError as err:
@@ -127,6 +135,8 @@ def _import_jaxmarl(env_id: str):
         raise ValueError(
             f"environment 'jaxmarl:{env_id}' needs JaxMARL, which is not installed{missing}: {INSTALL_HINT}"
         ) from None
+    finally:
+        sys.stdout, sys.stderr = streams
 
 
 def _registered() -> list[str]:
