@@ -102,10 +102,10 @@ class TrainConfig:
     layers: int = _field(2, "hidden layers of the actor and of the critic body")
     heads: int = _field(4, "attention heads (must divide hidden)")
     # The PRNG behind every random draw of a run (actions, environments, minibatch
-    # order). "unsafe_rbg" uses XLA's RngBitGenerator: on CPU it halves the update
-    # time and compiles faster than the default "threefry2x32" (measured: 3.3 s vs
-    # 6.3 s per update, 33 s vs 55 s compile); it is deterministic, but its split
-    # streams carry no independence guarantee. Choose "threefry2x32" for that.
+    # order). "unsafe_rbg" uses XLA's RngBitGenerator: on CPU it updates and compiles
+    # faster than jax's default "threefry2x32" (benchmarks/README.md, measured
+    # notes); it is deterministic, but its split streams carry no independence
+    # guarantee. Choose "threefry2x32" for that.
     prng_impl: str = _field("unsafe_rbg", "PRNG implementation: {prng_impls}")
     log_every: int = _field(5, "updates between metric fetches (one metrics row per update)")
     # updates between resumable checkpoints (at the next metric fetch)

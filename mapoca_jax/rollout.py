@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from mapoca_jax import envs
-from mapoca_jax.algos.common import sample_categorical
+from mapoca_jax.algos.losses import sample_categorical
 
 # policy(key, obs [..., A, D], action_mask [..., A, U]) -> actions [..., A]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]

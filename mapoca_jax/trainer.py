@@ -29,8 +29,8 @@ import optax
 from flax import struct
 
 from mapoca_jax import algos, envs
-from mapoca_jax.algos.common import (
-    Trajectory,
+from mapoca_jax.algos.base import Trajectory
+from mapoca_jax.algos.losses import (
     log_prob_and_entropy,
     masked_mean,
     normalize,

@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mapoca_jax import algos
+from mapoca_jax import algos, config
 from mapoca_jax.algos import absorbing, base, coma, ippo, losses, mappo
 from mapoca_jax.networks import Actor, POCACritic, ValueMLP, absorbing_state
 from mapoca_jax.train import TrainConfig, make_train, make_trainer
@@ -44,7 +44,7 @@ def _params(name):
 
 def _hparams(gamma=0.9, lam=0.5, vf_coef=0.5):
     f = lambda x: jnp.asarray(x, jnp.float32)
-    return base.HParams(f(1e-3), f(0.01), f(0.2), f(gamma), f(lam), f(vf_coef))
+    return config.HParams(f(1e-3), f(0.01), f(0.2), f(gamma), f(lam), f(vf_coef))
 
 
 def _traj(active, next_active, group_reward, terminated, truncated, critic, next_spawned=None):

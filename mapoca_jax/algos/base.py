@@ -30,20 +30,6 @@ POLICY_METRICS = ("loss", "policy_loss", "entropy", "approx_kl", "clip_fraction"
 
 
 @struct.dataclass
-class HParams:
-    """Hyperparameters that may differ between members of one vmapped sweep.
-
-    Each field is a float array (a scalar for one run, ``[S]`` under ``vmap``)."""
-
-    learning_rate: jax.Array
-    ent_coef: jax.Array
-    clip_eps: jax.Array
-    gamma: jax.Array
-    gae_lambda: jax.Array
-    vf_coef: jax.Array
-
-
-@struct.dataclass
 class Trajectory:
     """One rollout segment, ``[T, B, ...]``.
 
