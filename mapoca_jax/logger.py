@@ -6,9 +6,8 @@ means of the episodes that ended in it (``episodes``, ``episode_return``,
 ``episode_length``, ``success_rate``, ``<info>_per_episode``; NaN when none
 ended) and every metric the update returned besides its episode sums (the
 columns come from the metrics dict itself, so a metric an algorithm adds is
-logged without a list to extend here). The one exception is ``loss``, the total
-``L_clip + L_critic - ent_coef * H`` of the trainer, left out (``UNLOGGED``) so
-that ``metrics.csv`` keeps the columns it has always had.
+logged without a list to extend here), among them ``loss``, the total
+``L_clip + L_critic - ent_coef * H`` that the optimiser minimises.
 """
 
 from __future__ import annotations
@@ -24,8 +23,9 @@ import numpy as np
 TIMING_KEYS = ("wall_time", "steps_per_second")  # the only metrics.csv columns that vary between runs
 FIRST = ("update", "env_steps", *TIMING_KEYS)  # metrics.csv's first columns
 EPISODE_KEYS = ("episode_return", "success_rate", "episode_length")  # TensorBoard's "episode" group
-# The order metrics.csv has always given these columns; any other metric follows, sorted.
+# The order of these columns in metrics.csv; any other metric follows, sorted.
 METRIC_ORDER = (
+    "loss",
     "policy_loss",
     "value_loss",
     "baseline_loss",
@@ -34,15 +34,14 @@ METRIC_ORDER = (
     "approx_kl",
     "clip_fraction",
 )
-UNLOGGED = ("loss",)  # see the module docstring
 
 
 def metric_keys(raw: dict[str, Any], info_keys: Sequence[str]) -> list[str]:
     """The loss-side metrics among an update's outputs ``raw``: every key but the
     episode sums (``episodes``, ``return_sum``, ``length_sum``, ``<info>_sum``)
-    and ``UNLOGGED``, in ``METRIC_ORDER`` and then sorted."""
+    in ``METRIC_ORDER`` and then sorted."""
     sums = {"episodes", "return_sum", "length_sum", *(f"{k}_sum" for k in info_keys)}
-    keys = [k for k in raw if k not in sums and k not in UNLOGGED]
+    keys = [k for k in raw if k not in sums]
     known = [k for k in METRIC_ORDER if k in keys]
     return known + sorted(k for k in keys if k not in METRIC_ORDER)
 

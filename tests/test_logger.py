@@ -24,7 +24,7 @@ def test_every_metric_is_a_column_in_a_stable_order():
     rows = logger.summarize(raw, ("success", "key"))
     assert list(rows[0]) == [
         "episodes", "episode_return", "episode_length", "success_rate", "key_per_episode",
-        "policy_loss", "value_loss", "entropy", "zeta",
+        "loss", "policy_loss", "value_loss", "entropy", "zeta",
     ]  # fmt: skip
     assert rows[0]["episode_return"] == 1.5 and rows[0]["key_per_episode"] == 2.0 and rows[1]["zeta"] == 6.0
     assert math.isnan(rows[1]["episode_return"])  # no episode ended
