@@ -20,6 +20,7 @@ from collections.abc import Sequence
 import jax
 
 from mapoca_jax import envs
+from mapoca_jax.cli import Parser
 from mapoca_jax.envs.render import save_gif
 from mapoca_jax.evaluate import load_actor
 from mapoca_jax.rollout import Policy, actor_policy, record
@@ -31,15 +32,28 @@ def trained_policy(run_dir: str, greedy: bool = False) -> tuple[envs.Env, Policy
     return trainer.env, actor_policy(trainer.actor, actor_params, greedy)
 
 
+def positive_int(text: str) -> int:
+    """``--fps`` and ``--max-frames``: an integer of at least 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def main(argv: Sequence[str] | None = None, prog: str = "python -m mapoca_jax.render") -> int:
-    parser = argparse.ArgumentParser(prog=prog, description=__doc__.splitlines()[0])
+    parser = Parser(prog=prog, description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="dungeon_escape", help=f"one of: {', '.join(envs.names())}")
     parser.add_argument("--run", help="run folder with a checkpoint: act with its trained actor")
     parser.add_argument("--greedy", action="store_true", help="with --run: the most likely action")
     parser.add_argument("--out", default="episode.gif")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--fps", type=int, default=6)
-    parser.add_argument("--max-frames", type=int, default=None)
+    parser.add_argument("--fps", type=positive_int, default=6, help="frames per second (at least 1)")
+    parser.add_argument(
+        "--max-frames", type=positive_int, default=None, help="at most this many steps (at least 1)"
+    )
     args = parser.parse_args(argv)
     try:
         if args.run:
@@ -48,8 +62,10 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m mapoca_jax.re
             env, policy = trained_policy(args.run, args.greedy)
         else:
             env, policy = envs.make(args.env), None
+        if type(env).render is envs.Env.render:
+            raise ValueError(f"{env.name} has no renderer (render records the built-in tasks)")
     except ValueError as err:
-        parser.exit(2, f"{parser.prog}: error: {err}\n")
+        parser.fail(err)
     frames = record(env, jax.random.PRNGKey(args.seed), policy, args.max_frames)
     save_gif(frames, args.out, args.fps)
     print(f"wrote {args.out}: {len(frames)} frames")
