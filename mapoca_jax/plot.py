@@ -85,11 +85,36 @@ def read_sweep(sweep_dir: str) -> tuple[str, dict[str, list[Curves]]]:
     return str(config.get("base", {}).get("env", "")), groups
 
 
+def unique_folders(paths: Sequence[str]) -> list[str]:
+    """``paths`` in order, each folder once (by its real path: ``a``, ``a/`` and a
+    link to ``a`` are one folder)."""
+    seen: set[str] = set()
+    out = []
+    for path in paths:
+        real = os.path.realpath(path)
+        if real not in seen:
+            seen.add(real)
+            out.append(path)
+    return out
+
+
+def image_formats() -> set[str]:
+    """The file extensions matplotlib can save a figure as (``png``, ``pdf``, ``svg``, ...)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    return set(FigureCanvasBase.get_supported_filetypes())
+
+
+def available_keys(groups: dict[str, list[Curves]]) -> list[str]:
+    """The metric columns of any run in ``groups``, sorted."""
+    return sorted({k for runs in groups.values() for r in runs for k in r} - {"env_steps", "update"})
+
+
 def load_groups(paths: Sequence[str]) -> dict[str, list[Curves]]:
     """{label: runs} from run folders and sweep folders, in the order given; an
     ``on ENV`` suffix tells sweep configs apart when several envs are shown."""
     loaded: list[tuple[str, str, list[Curves]]] = []  # (env, label, runs)
-    for path in paths:
+    for path in unique_folders(paths):
         if os.path.exists(os.path.join(path, "sweep.csv")):
             env, groups = read_sweep(path)
             loaded += [(env, label, runs) for label, runs in groups.items()]
@@ -208,9 +233,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(f"no metrics.csv or sweep.csv in {', '.join(missing)}")
     if args.smooth < 1:
         parser.error(f"--smooth must be a positive integer, got {args.smooth}")
+    ext = os.path.splitext(args.out)[1][1:].lower()
+    if ext and ext not in image_formats():
+        parser.error(f"--out: matplotlib cannot write .{ext} (one of: {', '.join(sorted(image_formats()))})")
     groups = load_groups(args.runs)
     if not groups:
         parser.error("no logged updates in " + ", ".join(args.runs))
+    unknown = [k for k in args.keys if k not in available_keys(groups)]
+    if unknown:
+        parser.error(
+            f"--keys: no column {', '.join(unknown)} in these runs (available: "
+            f"{', '.join(available_keys(groups))})"
+        )
     plot_groups(groups, args.out, title=args.title, keys=args.keys, smooth=args.smooth)
     return 0
 

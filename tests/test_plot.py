@@ -114,3 +114,32 @@ def test_plot_runs_keeps_the_run_folder_call(tmp_path):
     run = make_run(tmp_path / "r0", "mapoca", 0)
     plot.plot_runs([str(run)], str(run / "curves.png"), title="mapoca on dungeon_escape")
     assert (run / "curves.png").stat().st_size > 10_000
+
+
+def _refused(capsys, argv):
+    with pytest.raises(SystemExit) as exit_info:
+        plot.main(argv)
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1, err
+    return err
+
+
+def test_cli_refuses_an_image_format_matplotlib_cannot_write(tmp_path, capsys):
+    run = make_run(tmp_path / "r0", "mapoca", 0)
+    err = _refused(capsys, [str(run), "--out", str(tmp_path / "x.xyz")])
+    assert ".xyz" in err and "png" in err
+    assert not (tmp_path / "x.xyz").exists()
+
+
+def test_cli_refuses_unknown_columns_naming_the_available_ones(tmp_path, capsys):
+    run = make_run(tmp_path / "r0", "mapoca", 0)
+    err = _refused(capsys, [str(run), "--keys", "nonexistent", "--out", str(tmp_path / "x.png")])
+    assert "nonexistent" in err and "episode_return" in err and "success_rate" in err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_the_same_folder_given_twice_is_one_run(tmp_path):
+    run = str(make_run(tmp_path / "r0", "mapoca", 0))
+    groups = plot.load_groups([run, run + "/", str(tmp_path / "." / "r0")])
+    assert [len(runs) for runs in groups.values()] == [1]
