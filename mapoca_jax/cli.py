@@ -46,6 +46,18 @@ def parse_env_kwargs(items: Sequence[str]) -> tuple[tuple[str, Any], ...]:
     return tuple(pairs)
 
 
+def check_output_file(flag: str, path: str) -> None:
+    """``ValueError`` unless ``path`` can be written as a file: not a folder, in a
+    folder that exists and is writable."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a folder, not a file")
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag} {path}: no folder {folder}")
+    if not os.access(folder, os.W_OK) or (os.path.exists(path) and not os.access(path, os.W_OK)):
+        raise ValueError(f"{flag} {path} is not writable")
+
+
 def flag(name: str) -> str:
     """The command-line flag of a ``TrainConfig`` field: ``num_envs`` -> ``--num-envs``."""
     return "--" + name.replace("_", "-")

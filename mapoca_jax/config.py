@@ -84,7 +84,7 @@ class TrainConfig:
 
     env: str = _field("dungeon_escape", "environment: {envs}, or jaxmarl:NAME (a JaxMARL environment)")
     algo: str = _field("mapoca", "algorithm: {algos}")
-    seed: int = _field(0, "seed of every random draw of the run")
+    seed: int = _field(0, "seed of every random draw of the run (0 <= seed < 2**32)")
     total_steps: int = _field(600_000, "environment steps (group transitions) in all")
     num_envs: int = _field(64, "environments run side by side (vmapped)")
     num_steps: int = _field(64, "rollout length per update; batch = num_envs * num_steps")
@@ -216,6 +216,16 @@ def preset_fields(
     }
 
 
+SEED_LIMIT = 2**32  # seeds are 0 <= seed < 2**32: what jax.random.PRNGKey takes without x64
+
+
+def check_seed(seed: int, name: str = "seed") -> None:
+    """``ValueError`` unless ``0 <= seed < 2**32`` (a larger seed would wrap around
+    or overflow in ``jax.random.PRNGKey``)."""
+    if not 0 <= seed < SEED_LIMIT:
+        raise ValueError(f"{name} must be in [0, 2**32) (what jax.random.PRNGKey takes), got {seed}")
+
+
 def validate(config: TrainConfig) -> None:
     """Raise ``ValueError`` with one line saying what is wrong in ``config`` and
     what is allowed (``TrainConfig.validate``)."""
@@ -223,6 +233,7 @@ def validate(config: TrainConfig) -> None:
         value = getattr(config, field.name)
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{field.name} must be a finite number, got {value}")
+    check_seed(config.seed)
     envs.make(config.env, **dict(config.env_kwargs))  # unknown env or parameter: ValueError
     if config.algo not in algos.names():
         raise ValueError(f"unknown algo {config.algo!r}; choose one of: {', '.join(algos.names())}")

@@ -23,10 +23,12 @@ from typing import Any
 import jax
 
 from mapoca_jax import checkpoint, cli
-from mapoca_jax.config import load_config
+from mapoca_jax.config import check_seed, load_config
 from mapoca_jax.rollout import actor_policy, first_episodes, record
 from mapoca_jax.stats import normal_interval, wilson_interval
 from mapoca_jax.trainer import Trainer, make_trainer
+
+MAX_EPISODES = 1_000_000  # per mode, all vmapped at once
 
 
 def load_actor(run_dir: str) -> tuple[Trainer, Any]:
@@ -82,14 +84,20 @@ def evaluate(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = cli.Parser(prog="python -m mapoca_jax.evaluate", description=__doc__.splitlines()[0])
     parser.add_argument("run", metavar="RUN_DIR", help="a run folder written by mapoca_jax.train")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes per mode (vmapped)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--episodes", type=int, default=100, help=f"episodes per mode (vmapped; 2 to {MAX_EPISODES:,})"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="0 <= seed < 2**32")
     parser.add_argument("--gif", help="also record one greedy episode as a GIF here")
     parser.add_argument("--json", dest="json_out", help="write the report as JSON here")
     args = parser.parse_args(argv)
     try:
-        if args.episodes < 2:
-            raise ValueError(f"--episodes must be at least 2, got {args.episodes}")
+        if not 2 <= args.episodes <= MAX_EPISODES:
+            raise ValueError(f"--episodes must be from 2 to {MAX_EPISODES:,}, got {args.episodes}")
+        check_seed(args.seed, "--seed")
+        for flag, path in (("--json", args.json_out), ("--gif", args.gif)):
+            if path:
+                cli.check_output_file(flag, path)
         if not os.path.isdir(args.run):
             raise ValueError(f"no run folder {args.run}")
         trainer, actor_params = load_actor(args.run)

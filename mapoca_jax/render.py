@@ -20,7 +20,8 @@ from collections.abc import Sequence
 import jax
 
 from mapoca_jax import envs
-from mapoca_jax.cli import Parser
+from mapoca_jax.cli import Parser, check_output_file
+from mapoca_jax.config import check_seed
 from mapoca_jax.envs.render import save_gif
 from mapoca_jax.evaluate import load_actor
 from mapoca_jax.rollout import Policy, actor_policy, record
@@ -49,13 +50,15 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m mapoca_jax.re
     parser.add_argument("--run", help="run folder with a checkpoint: act with its trained actor")
     parser.add_argument("--greedy", action="store_true", help="with --run: the most likely action")
     parser.add_argument("--out", default="episode.gif")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="0 <= seed < 2**32")
     parser.add_argument("--fps", type=positive_int, default=6, help="frames per second (at least 1)")
     parser.add_argument(
         "--max-frames", type=positive_int, default=None, help="at most this many steps (at least 1)"
     )
     args = parser.parse_args(argv)
     try:
+        check_seed(args.seed, "--seed")
+        check_output_file("--out", args.out)
         if args.run:
             if not os.path.isdir(args.run):
                 raise ValueError(f"no run folder {args.run}")

@@ -39,7 +39,7 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
 from mapoca_jax import cli, distributed, logger, loop, plot
-from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig, preset_fields
+from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig, check_seed, preset_fields
 from mapoca_jax.stats import t_interval, tail_mean
 from mapoca_jax.train import build_parser
 from mapoca_jax.trainer import make_trainer
@@ -71,6 +71,8 @@ def _checked_grid(
         raise ValueError("a grid needs at least one hyperparameter set and one seed")
     if batch is not None and batch < 1:
         raise ValueError(f"batch must be a positive integer, got {batch}")
+    for seed in seeds:
+        check_seed(seed)
     single = dataclasses.replace(config, devices=1)  # in a sweep, devices split the members
     single.validate()
     for h in hparams:
@@ -247,7 +249,7 @@ def build_sweep_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--algo", nargs="+", default=[defaults.algo], help=f"{helps['algo']}: one or more, run in turn"
     )
-    parser.add_argument("--seed", type=int, default=defaults.seed, help="first seed")
+    parser.add_argument("--seed", type=int, default=defaults.seed, help="first seed (0 <= seed < 2**32)")
     parser.add_argument("--seeds", type=int, default=3, help="seeds per config: SEED, SEED+1, ...")
     parser.add_argument(
         "--batch", type=int, default=0, help="train at most this many members at once (0: the whole grid)"
@@ -274,6 +276,8 @@ def sweep_configs(
         raise ValueError(f"--seeds must be a positive integer, got {args.seeds}")
     if args.batch < 0:
         raise ValueError(f"--batch must be >= 0, got {args.batch}")
+    check_seed(args.seed, "--seed")
+    check_seed(args.seed + args.seeds - 1, "--seed + --seeds - 1 (the last seed)")
     if len(set(args.algo)) != len(args.algo):
         raise ValueError(f"--algo lists an algorithm twice: {' '.join(args.algo)}")
     steps = args.num_steps if "num_steps" in given else None

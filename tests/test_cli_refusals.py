@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from mapoca_jax import render
+from mapoca_jax import evaluate, render
 
 HAVE_JAXMARL = True
 try:
@@ -41,3 +41,28 @@ def test_render_refuses_an_environment_without_renderer(tmp_path, capsys):
     err = refused(capsys, render.main, ["--env", "jaxmarl:MPE_simple_spread_v3", "--out", out])
     assert "no renderer" in err
     assert not os.path.exists(out)
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--episodes", "100000000"], "--episodes must be from 2 to 1,000,000"),
+        (["--seed", str(2**64)], "--seed must be in [0, 2**32)"),
+        (["--seed", "-1"], "--seed must be in [0, 2**32)"),
+        (["--json", "{tmp}"], "is a folder"),
+        (["--gif", "{tmp}/missing/x.gif"], "no folder"),
+    ],
+)
+def test_evaluate_checks_its_flags_before_evaluating(tmp_path, capsys, args, message):
+    run = tmp_path / "run"
+    run.mkdir()  # not a usable run: a flag must be refused before the folder is read
+    args = [a.replace("{tmp}", str(tmp_path)) for a in args]
+    err = refused(capsys, evaluate.main, [str(run), *args])
+    assert message in err
+
+
+def test_render_checks_its_seed_and_output_before_recording(tmp_path, capsys):
+    err = refused(capsys, render.main, ["--env", "baton_pass", "--seed", str(2**32)])
+    assert "--seed must be in [0, 2**32)" in err
+    err = refused(capsys, render.main, ["--env", "baton_pass", "--out", str(tmp_path / "no" / "x.gif")])
+    assert "no folder" in err

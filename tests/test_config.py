@@ -3,6 +3,7 @@
 import dataclasses
 
 import jax.numpy as jnp
+import pytest
 
 from mapoca_jax import cli, plot, sweep
 from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig
@@ -26,3 +27,11 @@ def test_every_field_has_a_flag_with_its_help():
         assert actions[dest].help and "{" not in actions[dest].help, field.name
     assert cli.flag("num_envs") == "--num-envs"
     assert "dungeon_escape" in actions["env"].help and "mapoca" in actions["algo"].help
+
+
+def test_seeds_are_what_prng_key_takes():
+    for seed in (0, 2**32 - 1):
+        TrainConfig(seed=seed).validate()
+    for seed in (-1, 2**32, 2**64):  # 2**32 would train bitwise the run of seed 0
+        with pytest.raises(ValueError, match=r"seed must be in \[0, 2\*\*32\)"):
+            TrainConfig(seed=seed).validate()

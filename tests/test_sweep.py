@@ -112,6 +112,8 @@ def test_an_invalid_member_is_refused_before_compiling():
         train_grid(CONFIG, [hparams_of(CONFIG, gamma=0.9), hparams_of(CONFIG, gamma=1.5)], [0])
     with pytest.raises(ValueError, match="unknown hyperparameter"):
         hparams_of(CONFIG, learning_rat=1e-3)
+    with pytest.raises(ValueError, match=r"seed must be in \[0, 2\*\*32\)"):
+        train_grid(CONFIG, [hparams_of(CONFIG)], [0, 2**32])
 
 
 def test_summary_statistics():
@@ -237,6 +239,8 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
         (["--env", "nope"], "unknown env"),
         (["--seeds", "0"], "--seeds must be a positive integer"),
         (["--batch", "-1"], "--batch must be >= 0"),
+        (["--seed", "-1"], "--seed must be in [0, 2**32)"),
+        (["--seed", "4294967295", "--seeds", "2"], "(the last seed) must be in [0, 2**32)"),
         (["--num-envs", "6", "--num-steps", "5", "--num-minibatches", "4"], "does not divide"),
         (["--env-kw", "size=2"], "size must be >= 5"),
         (["--resume", "runs/x"], "--resume is not available in a sweep"),

@@ -113,6 +113,9 @@ def test_cli_writes_a_complete_run_folder(tmp_path):
         (["--hidden", "30", "--heads", "4"], "divisible"),
         (["--no-such-flag"], "unrecognized arguments"),
         (["--num-envs", "many"], "invalid int value"),
+        (["--seed", "4294967296"], "seed must be in [0, 2**32)"),
+        (["--seed", "18446744073709551616"], "seed must be in [0, 2**32)"),
+        (["--seed", "-1"], "seed must be in [0, 2**32)"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, args, message):
