@@ -38,6 +38,8 @@ def parse_env_kwargs(items: Sequence[str]) -> tuple[tuple[str, Any], ...]:
         if "=" not in item:
             raise ValueError(f"--env-kw takes KEY=VALUE, got {item!r}")
         key, text = item.split("=", 1)
+        if not key.strip():
+            raise ValueError(f"--env-kw {item!r} names no parameter (KEY=VALUE)")
         try:
             value = json.loads(text)
         except json.JSONDecodeError:

@@ -7,7 +7,7 @@ import os
 
 import pytest
 
-from mapoca_jax import evaluate, render
+from mapoca_jax import cli, evaluate, render
 
 HAVE_JAXMARL = True
 try:
@@ -66,3 +66,9 @@ def test_render_checks_its_seed_and_output_before_recording(tmp_path, capsys):
     assert "--seed must be in [0, 2**32)" in err
     err = refused(capsys, render.main, ["--env", "baton_pass", "--out", str(tmp_path / "no" / "x.gif")])
     assert "no folder" in err
+
+
+@pytest.mark.parametrize("item", ["=3", " =3"])
+def test_env_kw_must_name_a_parameter(item):
+    with pytest.raises(ValueError, match="names no parameter"):
+        cli.parse_env_kwargs([item])

@@ -65,6 +65,20 @@ def test_unknown_environments_are_one_line_value_errors():
     assert "not_a_parameter" in _one_line_value_error(envs.make, "simple_spread", not_a_parameter=1)
 
 
+@pytest.mark.parametrize(
+    "env, kwargs, message",
+    [
+        ("dungeon_escape", {"max_steps": 2**31}, "must fit in int32"),
+        ("baton_pass", {"max_steps": -(2**31)}, "must fit in int32"),
+        ("dungeon_escape", {"size": 1025}, "'size' of environment 'dungeon_escape' must be <= 1024"),
+        ("push_block", {"num_small": 5000}, "must be <= 1024"),
+    ],
+)
+def test_integer_parameters_are_bounded(env, kwargs, message):
+    assert message in _one_line_value_error(envs.make, env, **kwargs)
+    envs.make(env, size=1024) if "size" in kwargs else envs.make(env, max_steps=2**31 - 2)
+
+
 @struct.dataclass
 class ToyState:
     time: jax.Array

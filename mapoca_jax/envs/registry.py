@@ -24,6 +24,11 @@ _REGISTRY: dict[str, tuple[Callable[[Any], Env], Any]] = {}
 # Names with this prefix are JaxMARL environments (``jaxmarl:SMAX``), built by
 # :mod:`mapoca_jax.envs.jaxmarl_adapter` with the keyword arguments of ``jaxmarl.make``.
 JAXMARL_PREFIX = "jaxmarl:"
+# Integer parameters: every one must fit in int32 with room to spare (< 2**31 - 1),
+# and every one but max_steps (a size, a radius or a count) at most MAX_SIZE, beyond
+# which the arrays of one environment would not fit in memory.
+INT32_LIMIT = 2**31 - 1
+MAX_SIZE = 1024
 
 
 def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
@@ -90,4 +95,12 @@ def _coerce(env: str, key: str, value: Any, expected: type) -> Any:
         raise ValueError(
             f"parameter {key!r} of environment {env!r} must be {expected.__name__}, got {value!r}"
         )
+    if expected is int:
+        if not -INT32_LIMIT < value < INT32_LIMIT:
+            raise ValueError(
+                f"parameter {key!r} of environment {env!r} must fit in int32 (|value| < 2**31 - 1), "
+                f"got {value!r}"
+            )
+        if key != "max_steps" and value > MAX_SIZE:
+            raise ValueError(f"parameter {key!r} of environment {env!r} must be <= {MAX_SIZE}, got {value!r}")
     return expected(value) if expected in (bool, int, float) else value
