@@ -60,6 +60,20 @@ def check_output_file(flag: str, path: str) -> None:
         raise ValueError(f"{flag} {path} is not writable")
 
 
+def check_output_folder(flag: str, path: str) -> None:
+    """``ValueError`` unless ``path`` is, or can be made, a writable folder (checked
+    before anything is compiled, so that a bad ``--out`` costs no compile)."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise ValueError(f"{flag} {path} is a file, not a folder")
+    existing = os.path.abspath(path)
+    while not os.path.exists(existing):
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        raise ValueError(f"{flag} {path}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: {existing} is not writable")
+
+
 def flag(name: str) -> str:
     """The command-line flag of a ``TrainConfig`` field: ``num_envs`` -> ``--num-envs``."""
     return "--" + name.replace("_", "-")

@@ -455,6 +455,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     out = getattr(args, "out", None) or os.path.join("runs", f"sweep-{bases[0].env}-{stamp}")
     if os.path.exists(out) and not (os.path.isdir(out) and not os.listdir(out)):
         parser.fail(f"{out} already exists and is not empty; choose another --out")
+    try:
+        cli.check_output_folder("--out", out)
+    except ValueError as err:
+        parser.fail(err)
     cli.enable_compile_cache(getattr(args, "compile_cache", None))  # as in a single run
     run_sweep(bases, grid, seeds, out, batch=args.batch, quiet=args.quiet)
     return 0

@@ -256,8 +256,15 @@ def _resumed_config(args: argparse.Namespace, given: set[str]) -> TrainConfig:
     config = load_config(args.resume)
     config = dataclasses.replace(config, **{k: getattr(args, k) for k in checkpoint.MAY_CHANGE if k in given})
     config.validate()  # before anything else reads the folder
-    if not checkpoint.Checkpointer(os.path.join(args.resume, "checkpoints")).steps():
+    steps = checkpoint.Checkpointer(os.path.join(args.resume, "checkpoints")).steps()
+    if not steps:
         raise ValueError(f"--resume: no checkpoint in {os.path.join(args.resume, 'checkpoints')}")
+    if config.num_updates < steps[-1]:
+        raise ValueError(
+            f"--total-steps {config.total_steps} is below the run's progress: its latest checkpoint "
+            f"is at update {steps[-1]} ({steps[-1] * config.batch_size} steps)"
+        )
+    cli.check_output_folder("--resume", args.resume)
     return config
 
 
@@ -277,10 +284,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             out = getattr(args, "out", None) or os.path.join(
                 "runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}"
             )
+            cli.check_output_folder("--out", out)
             if os.path.exists(os.path.join(out, "metrics.csv")):
                 raise ValueError(
                     f"run folder {out} already holds a run; choose another --out, or --resume it"
                 )
+            if os.path.exists(os.path.join(out, "sweep.csv")):
+                raise ValueError(f"{out} holds a sweep (sweep.csv); choose another --out")
         config.validate()
     except ValueError as err:
         parser.fail(err)

@@ -277,3 +277,39 @@ def test_evaluate_bad_input(finished_run, tmp_path, capsys, argv, message):
         evaluate.main(argv)
     err = capsys.readouterr().err
     assert exc.value.code == 2 and message in err and err.count("\n") == 1
+
+
+def test_resume_refuses_total_steps_below_the_progress_made(finished_run, tmp_path, capsys):
+    run = _copy(finished_run, tmp_path)
+    before = {name: (run / name).read_bytes() for name in ("metrics.csv", "config.json")}
+    err = _fails_with(capsys, ["--resume", str(run), "--total-steps", "1024"], "below the run's progress")
+    assert "update 16 (2048 steps)" in err
+    assert {name: (run / name).read_bytes() for name in before} == before
+
+
+@pytest.mark.parametrize(
+    "out, message",
+    [
+        ("{tmp}/a_file", "is a file, not a folder"),
+        ("{tmp}/a_file/run", "is a file, not a folder"),
+        ("{tmp}/sweep", "holds a sweep (sweep.csv)"),
+    ],
+)
+def test_out_must_be_a_writable_folder_holding_no_other_result(tmp_path, capsys, out, message):
+    (tmp_path / "a_file").write_text("precious\n")
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / "sweep.csv").write_text("precious\n")
+    _fails_with(capsys, flags(TINY) + ["--out", out.format(tmp=tmp_path), "--quiet"], message)
+    assert (tmp_path / "a_file").read_text() == "precious\n"
+    assert os.listdir(tmp_path / "sweep") == ["sweep.csv"]
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root may write into a read-only folder")
+def test_out_in_a_read_only_folder_is_refused_before_compiling(tmp_path, capsys):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        _fails_with(capsys, flags(TINY) + ["--out", str(locked / "run"), "--quiet"], "is not writable")
+    finally:
+        locked.chmod(0o700)
