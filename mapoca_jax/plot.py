@@ -21,7 +21,7 @@ import numpy as np
 
 from mapoca_jax import cli
 from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT
-from mapoca_jax.stats import mean_and_halfwidth
+from mapoca_jax.stats import RATE_COLUMNS, clip_rate, mean_and_halfwidth
 from mapoca_jax.stats import smooth as smooth_curve
 
 Curves = dict[str, np.ndarray]  # one run: column -> [updates]
@@ -144,6 +144,12 @@ def curve(runs: Sequence[Curves], key: str, smooth: int = 5) -> tuple[np.ndarray
     return runs[0]["env_steps"][:n], mean, half
 
 
+def band(key: str, mean: np.ndarray, half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 95% band ``mean -+ half`` of column ``key``, clipped to [0, 1] for a rate."""
+    low, high = mean - half, mean + half
+    return clip_rate(low, high) if key in RATE_COLUMNS else (low, high)
+
+
 def draw(ax: Any, groups: dict[str, list[Curves]], key: str, smooth: int = 5, colors: Any = None) -> None:
     """One panel: a mean line and a 95% band per group."""
     from matplotlib.ticker import EngFormatter
@@ -155,7 +161,8 @@ def draw(ax: Any, groups: dict[str, list[Curves]], key: str, smooth: int = 5, co
         x, mean, half = curve(runs, key, smooth)
         ax.plot(x, mean, color=color, label=f"{label} (n={len(runs)})", lw=1.6)
         if len(runs) > 1:
-            ax.fill_between(x, mean - half, mean + half, color=color, alpha=0.2, lw=0)
+            low, high = band(key, mean, half)
+            ax.fill_between(x, low, high, color=color, alpha=0.2, lw=0)
     ax.set_xlabel("environment steps")
     ax.set_ylabel(AXIS_LABELS.get(key, key.replace("_", " ")))
     ax.xaxis.set_major_formatter(EngFormatter(sep=""))

@@ -2,14 +2,24 @@
 "final" value of a run, trailing-mean smoothing of a curve, and the intervals:
 the 95% Student-t interval of a mean over seeds (plots, sweeps), the normal
 interval of a mean over many episodes and Wilson's interval of a success rate
-(evaluation)."""
+(evaluation). The interval of a rate (a column of ``RATE_COLUMNS``) is clipped
+to [0, 1] (``clip_rate``)."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
+
+RATE_COLUMNS = ("success_rate",)  # metrics in [0, 1], whose intervals are clipped to it
+
+
+def clip_rate(low: Any, high: Any) -> tuple[Any, Any]:
+    """An interval of a rate, ``low`` and ``high`` (floats or arrays), clipped to
+    [0, 1] (NaN stays NaN)."""
+    return np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
 
 
 def tail_mean(values: Sequence[float], frac: float = 0.05) -> float:

@@ -40,7 +40,7 @@ from jax.sharding import NamedSharding, PartitionSpec
 
 from mapoca_jax import cli, distributed, logger, loop, plot
 from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig, check_seed, preset_fields
-from mapoca_jax.stats import t_interval, tail_mean
+from mapoca_jax.stats import clip_rate, t_interval, tail_mean
 from mapoca_jax.train import build_parser
 from mapoca_jax.trainer import make_trainer
 
@@ -330,6 +330,7 @@ def summarize_sweep(
     for (algo, c), runs in member_rows.items():
         ret = t_interval([final_value(r, "episode_return") for r in runs])
         suc = t_interval([final_value(r, "success_rate") for r in runs])
+        suc_low, suc_high = (float(v) for v in clip_rate(suc[1], suc[2]))
         table.append(
             {
                 "label": plot.config_label(algo, values[algo, c], swept),
@@ -341,8 +342,8 @@ def summarize_sweep(
                 "return_low": ret[1],
                 "return_high": ret[2],
                 "success_mean": suc[0],
-                "success_low": suc[1],
-                "success_high": suc[2],
+                "success_low": suc_low,
+                "success_high": suc_high,
             }
         )
     table.sort(key=lambda r: -r["return_mean"] if not math.isnan(r["return_mean"]) else math.inf)

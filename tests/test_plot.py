@@ -143,3 +143,12 @@ def test_the_same_folder_given_twice_is_one_run(tmp_path):
     run = str(make_run(tmp_path / "r0", "mapoca", 0))
     groups = plot.load_groups([run, run + "/", str(tmp_path / "." / "r0")])
     assert [len(runs) for runs in groups.values()] == [1]
+
+
+def test_the_band_of_a_rate_stays_in_0_1():
+    mean, half = np.array([0.05, 0.5, 0.95]), np.array([0.2, 0.2, 0.2])
+    low, high = plot.band("success_rate", mean, half)
+    np.testing.assert_allclose(low, [0.0, 0.3, 0.75])
+    np.testing.assert_allclose(high, [0.25, 0.7, 1.0])
+    low, _ = plot.band("episode_return", mean, half)
+    np.testing.assert_allclose(low, mean - half)

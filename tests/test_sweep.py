@@ -273,3 +273,11 @@ def test_bad_input_from_a_real_process_has_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "learning_rate must be > 0" in proc.stderr
     assert not (tmp_path / "s").exists()
+
+
+def test_the_summary_interval_of_a_success_rate_stays_in_0_1():
+    runs = [[{"episode_return": r, "success_rate": s}] for r, s in ((0.0, 0.0), (1.0, 0.0), (2.0, 0.3))]
+    (row,) = sweep.summarize_sweep({("mapoca", 0): runs}, {("mapoca", 0): {"learning_rate": 1e-3}}, [])
+    assert t_interval([0.0, 0.0, 0.3])[1] < 0  # the unclipped interval would leave [0, 1]
+    assert row["success_low"] == 0.0 and 0.1 < row["success_high"] <= 1.0
+    assert row["return_low"] < 0  # a return is not a rate: not clipped
