@@ -176,7 +176,8 @@ class Actor(nn.Module):
     """Decentralised policy on an agent's own observation (parameters shared).
 
     ``obs [..., D]``, ``action_mask [..., U]`` -> logits ``[..., U]`` in which
-    unavailable actions have logit ``MASKED_LOGIT``. ``init_scheme``: one of ``INITS``."""
+    unavailable actions have logit ``MASKED_LOGIT`` (``masked_logits``: with no
+    available action, action 0). ``init_scheme``: one of ``INITS``."""
 
     num_actions: int
     hidden: int = 64
@@ -187,7 +188,18 @@ class Actor(nn.Module):
     def __call__(self, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
         x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(obs)
         logits = Dense(self.num_actions, kernel_init=layer_init(self.init_scheme, "policy"))(x)
-        return jnp.where(action_mask, logits, MASKED_LOGIT)
+        return masked_logits(logits, action_mask)
+
+
+def masked_logits(logits: jax.Array, action_mask: jax.Array) -> jax.Array:
+    """``logits [..., U]`` with ``MASKED_LOGIT`` on the unavailable actions
+    (``action_mask [..., U]``). An agent with no available action (an empty slot,
+    or a live agent whose every action is masked) takes action 0 (a no-op) and
+    contributes no gradient: its logits are the constants ``[0, MASKED_LOGIT,
+    ...]``, so action 0 has probability 1 and log-probability 0, and no NaN arises."""
+    none = ~jnp.any(action_mask, -1, keepdims=True)
+    first = jnp.arange(logits.shape[-1]) == 0
+    return jnp.where(action_mask, logits, jnp.where(none & first, 0.0, MASKED_LOGIT))
 
 
 def _layer_norm(x: jax.Array, eps: float = 1e-5) -> jax.Array:

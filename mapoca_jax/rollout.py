@@ -24,6 +24,7 @@ import numpy as np
 
 from mapoca_jax import envs
 from mapoca_jax.algos.losses import sample_categorical
+from mapoca_jax.networks import masked_logits
 
 # policy(key, obs [..., A, D], action_mask [..., A, U]) -> actions [..., A]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -32,8 +33,9 @@ Step = Callable[[jax.Array, Any, jax.Array], tuple[Any, envs.TimeStep]]
 
 
 def uniform_policy(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
-    """Uniformly random among each agent's available actions ``[..., A]``."""
-    return jax.random.categorical(key, jnp.where(action_mask, 0.0, -1e9))
+    """Uniformly random among each agent's available actions ``[..., A]`` (action 0
+    for an agent with none: ``networks.masked_logits``)."""
+    return jax.random.categorical(key, masked_logits(jnp.zeros(action_mask.shape), action_mask))
 
 
 def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy:

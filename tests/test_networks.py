@@ -199,3 +199,39 @@ def test_empty_sets_are_finite_with_finite_gradients(A):
     out = ResidualSelfAttention(8, 4).init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((3, A), bool))[0]
     assert np.all(np.isfinite(out))
     assert np.all(masked_mean(x, jnp.zeros((3, A), bool)) == 0.0)
+
+
+def test_an_agent_with_no_available_action_takes_action_0_without_gradient_or_nan():
+    from mapoca_jax.algos.losses import sample_categorical
+    from mapoca_jax.networks import MASKED_LOGIT, Actor
+    from mapoca_jax.rollout import uniform_policy
+
+    actor = Actor(num_actions=5, hidden=8)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (4, 6))
+    mask = jnp.array([[1, 1, 1, 1, 1], [0, 1, 0, 1, 0], [0, 0, 0, 0, 0], [0, 0, 0, 0, 1]], bool)
+    params = actor.init(jax.random.PRNGKey(1), obs, mask)
+    logits = actor.apply(params, obs, mask)
+    raw = actor.apply(params, obs, jnp.ones_like(mask))  # the network's own logits
+    # an agent with an available action: exactly the masked logits as ever
+    live = np.array([0, 1, 3])
+    np.testing.assert_array_equal(logits[live], jnp.where(mask, raw, MASKED_LOGIT)[live])
+    np.testing.assert_array_equal(logits[2], [0.0] + [MASKED_LOGIT] * 4)
+    allowed = mask.at[2, 0].set(True)  # the all-masked agent: action 0 only
+    keys = jax.random.split(jax.random.PRNGKey(2), 2000)
+    for policy in (
+        lambda k: sample_categorical(k, jax.nn.softmax(logits, -1)),
+        lambda k: uniform_policy(k, obs, mask),
+    ):
+        actions = jax.vmap(policy)(keys)  # [2000, 4]
+        assert bool(jnp.all(jnp.take_along_axis(allowed[None], actions[..., None], -1)))
+    assert int(jnp.argmax(logits[2])) == 0
+
+    def logp_of_2(p):
+        return jax.nn.log_softmax(actor.apply(p, obs, mask), -1)[2, 0]
+
+    assert float(logp_of_2(params)) == 0.0
+    grads = jax.grad(logp_of_2)(params)
+    assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(grads))
+    logp = jax.nn.log_softmax(logits, -1)
+    entropy = -(jnp.exp(logp) * logp).sum(-1)
+    assert bool(jnp.all(jnp.isfinite(logp))) and bool(jnp.all(jnp.isfinite(entropy)))
