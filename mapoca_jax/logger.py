@@ -105,21 +105,44 @@ def csv_value(key: str, value: float) -> Any:
     return int(value) if key in ("update", "env_steps") else value
 
 
+class MetricsError(ValueError):
+    """A ``metrics.csv`` that a resumed run cannot continue (missing, or a row cut)."""
+
+
 def read_rows(path: str, upto: int) -> tuple[list[str], list[dict[str, float]]]:
-    """Header and the first ``upto`` rows of ``metrics.csv`` (a resumed run redoes the rest)."""
-    with open(path, newline="") as f:
+    """Header and the first ``upto`` rows of ``metrics.csv`` (a resumed run redoes
+    the rest, so a row cut by a kill after the checkpoint is simply dropped).
+
+    ``MetricsError`` (one line) where the file is missing, or where one of those
+    ``upto`` rows is incomplete (fewer fields than the header, or a field that is
+    not a number): the rows before the checkpoint cannot be recomputed, and a
+    cut row read as it stands would put wrong values into the resumed run."""
+    try:
+        f = open(path, newline="")  # noqa: SIM115 (closed below)
+    except OSError as err:
+        raise MetricsError(f"cannot resume: {path} is unreadable ({err.strerror})") from None
+    with f:
         reader = csv.DictReader(f)
         fields = list(reader.fieldnames or [])
         rows = []
         for row in reader:
             if len(rows) == upto:
                 break
-            rows.append({k: float(v) if v not in ("", None) else math.nan for k, v in row.items()})
+            rows.append(_parse_row(path, len(rows) + 2, row))
     if len(rows) < upto or any(int(r["update"]) != i + 1 for i, r in enumerate(rows)):
-        raise ValueError(
+        raise MetricsError(
             f"{path} holds {len(rows)} complete rows, fewer than the checkpoint's {upto} updates"
         )
     return fields, rows
+
+
+def _parse_row(path: str, line: int, row: dict[str, Any]) -> dict[str, float]:
+    if None in row or any(v is None for v in row.values()):
+        raise MetricsError(f"cannot resume: line {line} of {path} is incomplete (a cut write)")
+    try:
+        return {k: float(v) if v != "" else math.nan for k, v in row.items()}
+    except ValueError:
+        raise MetricsError(f"cannot resume: line {line} of {path} holds a field that is no number") from None
 
 
 def _tensorboard(out: str, purge_step: int | None) -> Any:

@@ -296,7 +296,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.fail(err)
     try:
         run(config, out, quiet=args.quiet, resume=resume)
-    except checkpoint.CheckpointError as err:
+    except (checkpoint.CheckpointError, logger.MetricsError) as err:
         parser.fail(err)
     except RunStopped as err:
         parser.exit(err.code, f"{parser.prog}: {'error: ' if err.code == 1 else ''}{err}\n")

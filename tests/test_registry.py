@@ -233,3 +233,9 @@ def test_the_advantage_shape_is_checked(fresh_algo_registry):
     algo = algos.make("toy", SimpleNamespace(num_actions=3, num_agents=2), CONFIG)
     with pytest.raises(AssertionError):
         algo.targets(SimpleNamespace(active=jnp.ones((4, 2, 3), bool)), None, {})
+
+
+@pytest.mark.parametrize("value", [float("inf"), float("-inf"), float("nan")])
+def test_float_parameters_must_be_finite(value):
+    with pytest.raises(ValueError, match="'live_penalty' of environment 'baton_pass' must be finite"):
+        envs.make("baton_pass", live_penalty=value)

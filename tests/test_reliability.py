@@ -313,3 +313,32 @@ def test_out_in_a_read_only_folder_is_refused_before_compiling(tmp_path, capsys)
         _fails_with(capsys, flags(TINY) + ["--out", str(locked / "run"), "--quiet"], "is not writable")
     finally:
         locked.chmod(0o700)
+
+
+def test_resume_refuses_a_cut_row_before_the_checkpoint_or_no_metrics_csv(finished_run, tmp_path, capsys):
+    """A kill mid-write can leave the last row of metrics.csv cut. Resuming used to
+    read it as it stood (its missing fields as 0.0 or NaN) and write it back; now a
+    cut row among those the checkpoint keeps is refused, as is a deleted file."""
+    run = _copy(finished_run, tmp_path)
+    text = (run / "metrics.csv").read_text()
+    (run / "metrics.csv").write_text(text[:-40])  # the last row (update 16, the checkpoint's) cut
+    before = (run / "metrics.csv").read_bytes()
+    err = _fails_with(capsys, ["--resume", str(run), "--total-steps", "4096"], "is incomplete (a cut write)")
+    assert "line 17 of" in err  # the header, then updates 1..16
+    assert (run / "metrics.csv").read_bytes() == before
+    (run / "metrics.csv").unlink()
+    _fails_with(capsys, ["--resume", str(run), "--total-steps", "4096"], "metrics.csv is unreadable")
+    assert not (run / "metrics.csv").exists()
+
+
+def test_a_row_cut_after_the_checkpoint_is_dropped_and_redone(tmp_path):
+    """Rows after the checkpoint are redone on resume, so a cut one there is dropped."""
+    from mapoca_jax import logger
+
+    path = tmp_path / "metrics.csv"
+    path.write_text("update,env_steps,loss\n1,8,0.5\n2,16,0.25\n3,24,0.1")
+    path.write_text(path.read_text()[:-4])  # row 3 cut
+    fields, rows = logger.read_rows(str(path), 2)
+    assert fields == ["update", "env_steps", "loss"] and [r["loss"] for r in rows] == [0.5, 0.25]
+    with pytest.raises(logger.MetricsError, match="line 4 of .* is incomplete"):
+        logger.read_rows(str(path), 3)

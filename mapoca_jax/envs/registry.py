@@ -11,6 +11,7 @@ only adapter this module knows; :mod:`mapoca_jax.envs.core` knows none.
 from __future__ import annotations
 
 import dataclasses
+import math
 import numbers
 from collections.abc import Callable
 from typing import Any
@@ -95,6 +96,8 @@ def _coerce(env: str, key: str, value: Any, expected: type) -> Any:
         raise ValueError(
             f"parameter {key!r} of environment {env!r} must be {expected.__name__}, got {value!r}"
         )
+    if expected is float and not math.isfinite(value):
+        raise ValueError(f"parameter {key!r} of environment {env!r} must be finite, got {value!r}")
     if expected is int:
         if not -INT32_LIMIT < value < INT32_LIMIT:
             raise ValueError(
