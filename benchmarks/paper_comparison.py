@@ -57,7 +57,7 @@ ENVS = ("baton_pass", "dungeon_escape_hard", "push_block", "simple_spread")
 ALGOS = ("mapoca", "ippo", "coma", "mappo", "mapoca_absorbing")
 BUDGETS = {
     "baton_pass": 2_000_000,
-    "dungeon_escape_hard": 1_000_000,
+    "dungeon_escape_hard": 2_000_000,  # MA-POCA seed 0 was at 0.75 success after 1M, still rising
     "push_block": 2_000_000,
     "simple_spread": 100_000,
     "dungeon_escape": 600_000,
@@ -234,7 +234,12 @@ def _minutes(seconds: float) -> str:
 
 # The floor (uniformly random policy) and ceiling (scripted full-state policy) of each
 # task, as measured in the environments' docstrings (2048 episodes each).
-FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {}
+FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {
+    "baton_pass": ("return 0.01", "return 18.41, the cap of 20 foods in every episode"),
+    "dungeon_escape_hard": ("success 0.006", "success 0.977"),
+    "push_block": ("return -0.23", "return 9.88"),
+    "simple_spread": ("team return -27.1", "none written"),
+}
 
 
 def _row(env: str, algo: str, s: dict) -> str:
@@ -323,10 +328,13 @@ def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str |
             column = (lambda r, key=key: r[key]) if key != "measure" else MEASURES[env][1]
             ys = np.stack([smooth_curve(column(r)[:n], smooth) for r in curves])
             mean, half = mean_and_halfwidth(ys)
+            low, high = mean - half, mean + half
+            if key == "success_rate":  # a rate: its band stays in [0, 1]
+                low, high = np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
             colour = colours.get(algo)
             ax.plot(x, mean, color=colour, label=f"{LABELS.get(algo, algo)} (n={len(curves)})")
             if len(curves) > 1:
-                ax.fill_between(x, mean - half, mean + half, color=colour, alpha=0.2, linewidth=0)
+                ax.fill_between(x, low, high, color=colour, alpha=0.2, linewidth=0)
         if env in REFERENCE and REFERENCE[env][0] == key:
             ax.axhline(REFERENCE[env][1], color="k", linestyle=":", linewidth=1, label="reference")
         ax.set_xlabel("environment steps (per seed)")
