@@ -268,7 +268,11 @@ def test_evaluate_reports_intervals_and_records_a_gif(finished_run, tmp_path, ca
 
 @pytest.mark.parametrize(
     "argv, message",
-    [(["/no/run"], "no run folder"), (["{run}", "--episodes", "1"], "at least 2"), (["{empty}"], "config")],
+    [
+        (["/no/run"], "no run folder"),
+        (["{run}", "--episodes", "1"], "must be from 2 to 1,000,000"),
+        (["{empty}"], "config"),
+    ],
 )
 def test_evaluate_bad_input(finished_run, tmp_path, capsys, argv, message):
     (tmp_path / "empty").mkdir()
