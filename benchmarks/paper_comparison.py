@@ -9,7 +9,8 @@ mapoca_jax.train --env ENV --algo ALGO --seed S --total-steps N`` with the defau
 ``runs/paper_comparison``). Runs are the unit of work because they checkpoint and
 resume: a stopped comparison is started again with the same command, which skips
 the runs already recorded, resumes the ones with a checkpoint and starts the rest.
-``--jobs J`` runs J at a time, each pinned to its own core (``taskset``), which
+``--jobs J`` runs J at a time, each pinned to its own core (``taskset``; ``--cores``
+names them, so that two comparisons can share a machine), which
 on a 2-core machine beats one run on both cores (small batches gain little from a
 second thread). The order is task by task, seed by seed, so that a partial
 comparison has balanced seeds across algorithms.
@@ -382,7 +383,7 @@ def run_all(units: list[tuple[str, str, int]], budgets, args, report) -> None:
     """Run the units ``(env, algo, seed)``, ``args.jobs`` at a time, recording each."""
     pending = list(units)
     running: dict[int, tuple] = {}  # core -> (process, folder, log, unit, started)
-    cores = list(range(args.jobs))
+    cores = args.cores if args.cores else list(range(args.jobs))
     while pending or running:
         for core in cores:
             if core not in running and pending:
@@ -426,6 +427,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--steps", nargs="*", default=[], metavar="ENV=N", help=f"per-seed budgets (default {BUDGETS})"
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time, one per core")
+    parser.add_argument(
+        "--cores", nargs="+", type=int, default=None, help="the cores to pin runs to (default 0 .. jobs-1)"
+    )
     parser.add_argument("--out", default=DEFAULT_OUT, help="where the results are recorded")
     parser.add_argument("--runs", default=DEFAULT_RUNS, help="where the run folders live")
     parser.add_argument("--report", action="store_true", help="only rewrite results.md and the plots")
