@@ -130,8 +130,12 @@ def test_same_key_same_episode(name):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@pytest.mark.parametrize("impl", [None, "unsafe_rbg"])
-@pytest.mark.parametrize("name", envs.names())
+# Every task with the trainer's keys (unsafe_rbg, whose batch keys ``split_keys``
+# draws differently), one with legacy keys too: the keys reach the tasks only
+# through ``split_keys``, whose own test covers each PRNG.
+@pytest.mark.parametrize(
+    "name, impl", [(name, "unsafe_rbg") for name in envs.names()] + [("dungeon_escape", None)]
+)
 def test_step_batch_equals_stepping_and_resetting_each_env(name, impl):
     steps = envs.make(name).max_steps + 10  # past the first time limit: every env resets
     a = _rollout(name, 5, steps=steps, num_envs=4, how="reference", impl=impl)

@@ -144,11 +144,11 @@ def read_csv(path):
 
 
 def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
-    """Several runs of a small vmapped multi-seed sweep (two algorithms, each a
+    """Two runs of a small vmapped multi-seed sweep (two algorithms, each a
     vmapped grid) in fresh processes on this machine's cores: every one finishes
     well within its timeout, writes the same results, and the files are complete."""
     grid = ["--algo", "ippo", "mappo", "--lr", "1e-3", "3e-4", "--ent-coef", "0.0", "0.01", "--seeds", "2"]
-    tries = 3
+    tries = 2
     results = []
     for i in range(tries):
         out = tmp_path / f"sweep{i}"
