@@ -7,8 +7,8 @@ Dispatch is asynchronous, so the host waits only when it fetches a chunk of
 (in the style of Brax's ``progress_fn``: logging and progress bars live there).
 Optionally the loop also guards against non-finite metrics and parameters
 (``guard``), saves checkpoints every ``checkpoint_every`` updates (``save``) and
-stops at a chunk boundary on Ctrl-C (``interruptible``); a stop raises
-``RunStopped`` with the process exit status to use.
+stops at a chunk boundary on Ctrl-C or SIGTERM (``interruptible``); a stop raises
+``RunStopped`` with the process exit status to use (130 and 143).
 """
 
 from __future__ import annotations
@@ -51,32 +51,39 @@ class Chunk(NamedTuple):
 
 
 class Interrupt:
-    """SIGINT (Ctrl-C) asks the loop to stop at the next chunk boundary; a second
-    Ctrl-C stops at once."""
+    """SIGINT (Ctrl-C) or SIGTERM (what batch schedulers, container runtimes and
+    ``timeout`` send before they kill) asks the loop to stop at the next chunk
+    boundary; a second signal stops at once (``SystemExit``, code 128 + signal)."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous = None
+        self.signum = signal.SIGINT
+        self._previous: dict[int, Any] = {}
 
     def _handle(self, signum, frame):
+        name = signal.Signals(signum).name
         if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
+            print(f"\n{name} again: stopping now, without a checkpoint", file=sys.stderr)
+            raise SystemExit(128 + signum)
+        self.requested, self.signum = True, signum
         print(
-            "\ninterrupted: finishing this chunk and saving a checkpoint (Ctrl-C again to abort)",
+            f"\n{name}: finishing this chunk and saving a checkpoint ({name} again to abort)",
             file=sys.stderr,
         )
 
     def __enter__(self) -> Interrupt:
         try:
-            self._previous = signal.signal(signal.SIGINT, self._handle)
+            for signum in self.SIGNALS:
+                self._previous[signum] = signal.signal(signum, self._handle)
         except ValueError:  # not the main thread: leave signals alone
-            self._previous = None
+            self._previous = {}
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for signum, previous in self._previous.items():
+            signal.signal(signum, previous)
 
 
 def first_non_finite(raw: dict[str, np.ndarray]) -> tuple[int, str, float] | None:
@@ -128,9 +135,9 @@ def run_updates(
     (code 1) is raised. With ``save(state, done)``, a checkpoint is saved after
     every ``checkpoint_every`` updates and at the end (``done`` is the first
     update a resumed run redoes: a resumed run starts at a saved one). With
-    ``interruptible``, Ctrl-C (``Interrupt``; ``agree`` makes every process see
-    process 0's request) saves the state and raises ``RunStopped`` (code 130)
-    at the next chunk boundary."""
+    ``interruptible``, Ctrl-C or SIGTERM (``Interrupt``; ``agree`` makes every
+    process see process 0's request) saves the state and raises ``RunStopped``
+    (code 130 or 143) at the next chunk boundary."""
     saved = done if done else -1
     start = time.perf_counter() - wall_offset
     with Interrupt() if interruptible else contextlib.nullcontext(Interrupt()) as interrupt:
@@ -164,9 +171,10 @@ def run_updates(
         if done < num_updates:  # interrupted
             if save is not None and saved != done:
                 save(state, done)
+            name = signal.Signals(interrupt.signum).name
             raise RunStopped(
-                f"interrupted at update {done} of {num_updates}; checkpoint {checkpoint_path(done)}. "
-                f"Continue with: {resume_command}",
-                code=130,
+                f"interrupted ({name}) at update {done} of {num_updates}; checkpoint "
+                f"{checkpoint_path(done)}. Continue with: {resume_command}",
+                code=128 + interrupt.signum,
             )
     return state, done

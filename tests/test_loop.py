@@ -1,5 +1,7 @@
 """The host loop on a toy update (no trainer to compile)."""
 
+import os
+import signal
 from typing import Any
 
 import jax.numpy as jnp
@@ -46,3 +48,41 @@ def test_a_non_finite_metric_stops_the_run_at_the_last_good_state():
             save=lambda s, d: saves.append((d, int(s.update))), checkpoint_every=100,
         )  # fmt: skip
     assert err.value.code == 1 and chunks[-1].bad[:2] == (1, "loss") and saves == [(3, 3)]
+
+
+@pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_stops_at_the_chunk_boundary_and_saves(signum, code):
+    """SIGTERM (a scheduler's stop) is handled as Ctrl-C is: the chunk in flight
+    finishes, its state is saved, and RunStopped carries 128 + the signal."""
+    chunks, saves = [], []
+    before = signal.getsignal(signum)
+
+    def on_chunk(chunk):
+        chunks.append(chunk)
+        if len(chunks) == 2:
+            os.kill(os.getpid(), signum)
+
+    stopped = rf"interrupted \({signal.Signals(signum).name}\) at update 6"
+    with pytest.raises(loop.RunStopped, match=stopped) as err:
+        loop.run_updates(
+            _update(), State(jnp.zeros(2), jnp.zeros((), jnp.int32)), 1.0,
+            num_updates=30, log_every=3, on_chunk=on_chunk, interruptible=True,
+            save=lambda s, d: saves.append((d, int(s.update))), checkpoint_every=100,
+        )  # fmt: skip
+    assert err.value.code == code and saves == [(6, 6)] and len(chunks) == 2
+    assert signal.getsignal(signum) == before  # the handler is the one before the loop
+
+
+def test_a_second_signal_stops_at_once(capsys):
+    def on_chunk(chunk):
+        os.kill(os.getpid(), signal.SIGTERM)
+        if chunk.done == 0:
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    with pytest.raises(SystemExit) as exit_:
+        loop.run_updates(
+            _update(), State(jnp.zeros(2), jnp.zeros((), jnp.int32)), 1.0,
+            num_updates=30, log_every=3, on_chunk=on_chunk, interruptible=True,
+            save=lambda s, d: None, checkpoint_every=100,
+        )  # fmt: skip
+    assert exit_.value.code == 143 and "SIGTERM again: stopping now" in capsys.readouterr().err

@@ -68,7 +68,7 @@ def test_resume_after_sigkill_and_ctrl_c_is_bitwise_identical_to_an_uninterrupte
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]
-    assert "interrupted at update" in err and "--resume" in err
+    assert "interrupted (SIGINT) at update" in err and "--resume" in err
     interrupted_at = checkpoint.Checkpointer(str(broken / "checkpoints")).steps()[-1]
     assert killed_at < interrupted_at < 40
     assert len(_learning_columns(broken)) == interrupted_at
