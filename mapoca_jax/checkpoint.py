@@ -23,11 +23,17 @@ from typing import Any
 
 import jax
 
+from mapoca_jax.config import HPARAM_NAMES
+from mapoca_jax.logger import WriteError
+
 # 2: the RunnerState holds ``spawned`` (the new agents of the current observations).
 FORMAT = 2
-# Config fields a resumed run may change: they steer the host loop and the device
-# layout, not the math.
-MAY_CHANGE = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints", "devices")
+# Config fields a resumed run may change: those that steer the host loop and the
+# device layout, and the hyperparameters the compiled update takes as arguments
+# (``HParams``: learning rate, entropy, clipping, ...), so that a run that diverged
+# can go on from its last good checkpoint with other values. None changes a shape.
+HOST_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints", "devices")
+MAY_CHANGE = (*HOST_FIELDS, *HPARAM_NAMES)
 
 
 class CheckpointError(ValueError):
@@ -110,8 +116,11 @@ class Checkpointer:
         if step in mngr.all_steps():
             return self.path(step)
         args = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
-        mngr.save(step, args=args, force=True)
-        mngr.wait_until_finished()
+        try:
+            mngr.save(step, args=args, force=True)
+            mngr.wait_until_finished()
+        except Exception as err:  # orbax and tensorstore wrap OSError in several kinds
+            raise WriteError(f"the checkpoint {self.path(step)}", err) from None
         return self.path(step)
 
     def restore(self, template: Any, config: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:

@@ -128,3 +128,50 @@ def jit_trainer(trainer: Any, key: jax.Array, hp: Any, devices: int) -> tuple[An
     init = jax.jit(trainer.init, out_shardings=shardings)
     update = jax.jit(trainer.update, in_shardings=(shardings, hp_sharding), out_shardings=(shardings, None))
     return init, update, place(hp, hp_sharding), shardings
+
+
+class DoesNotFit(ValueError):
+    """A compiled program whose buffers need more memory than its device has free."""
+
+
+def available_memory() -> int | None:
+    """Bytes free on the first local device: the allocator's limit less what is in
+    use on an accelerator, ``MemAvailable`` of ``/proc/meminfo`` on a CPU (None
+    where neither is known)."""
+    stats = jax.local_devices()[0].memory_stats()
+    if stats and "bytes_limit" in stats:
+        return int(stats["bytes_limit"]) - int(stats.get("bytes_in_use", 0))
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def check_fits(compiled: Any, what: str) -> int:
+    """Refuse (``DoesNotFit``, one line) a compiled program whose arguments, outputs
+    and temporaries (XLA's buffer assignment, per device) exceed the free memory,
+    before anything is allocated for it; returns the bytes it needs (0 if XLA does
+    not say)."""
+    try:
+        stats = compiled.memory_analysis()
+    except (AttributeError, NotImplementedError, jax.errors.JaxRuntimeError):
+        return 0
+    if stats is None:
+        return 0
+    need = (
+        stats.argument_size_in_bytes
+        + stats.output_size_in_bytes
+        + stats.temp_size_in_bytes
+        - stats.alias_size_in_bytes
+    )
+    free = available_memory()
+    if free is not None and need > free:
+        raise DoesNotFit(
+            f"{what} needs {need / 2**30:,.1f} GiB of memory per device and {free / 2**30:,.1f} GiB "
+            "is free; use fewer --num-envs or --num-steps (or more --num-minibatches)"
+        )
+    return need

@@ -12,9 +12,13 @@ logged without a list to extend here), among them ``loss``, the total
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import math
 import os
+import socket
+import struct
+import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -105,6 +109,28 @@ def csv_value(key: str, value: float) -> Any:
     return int(value) if key in ("update", "env_steps") else value
 
 
+class WriteError(OSError):
+    """A file of the run could not be written (a full disk, a quota): one line
+    naming the path."""
+
+    def __init__(self, path: str, err: BaseException):
+        text = str(err).strip()
+        first_line = text.splitlines()[0][:200] if text else type(err).__name__
+        reason = getattr(err, "strerror", None) or first_line
+        super().__init__(f"cannot write {path}: {reason}")
+
+
+@contextlib.contextmanager
+def writing(path: str):
+    """Turn an ``OSError`` raised inside into a ``WriteError`` naming ``path``."""
+    try:
+        yield
+    except WriteError:
+        raise
+    except OSError as err:
+        raise WriteError(path, err) from None
+
+
 class MetricsError(ValueError):
     """A ``metrics.csv`` that a resumed run cannot continue (missing, or a row cut)."""
 
@@ -145,12 +171,57 @@ def _parse_row(path: str, line: int, row: dict[str, Any]) -> dict[str, float]:
         raise MetricsError(f"cannot resume: line {line} of {path} holds a field that is no number") from None
 
 
-def _tensorboard(out: str, purge_step: int | None) -> Any:
+class EventFile:
+    """A TensorBoard event file written in the caller's thread: TFRecord framing
+    (length, masked CRC-32C, ``Event`` proto, masked CRC-32C) of the protos that
+    tensorboardX ships. Written here rather than with tensorboardX's writer, whose
+    thread and exit hook print tracebacks once a write fails (a full disk): here a
+    failed write is an ``OSError`` of ``write``/``flush``, like any other file's.
+
+    ``purge_step`` (a resumed run) starts the file with a session start at that
+    step, which tells TensorBoard to drop the earlier files' events from it on."""
+
+    def __init__(self, out: str, purge_step: int | None = None):
+        from tensorboardX.crc32c import crc32c
+        from tensorboardX.proto import event_pb2, summary_pb2
+
+        self._crc32c, self._event_pb2, self._summary_pb2 = crc32c, event_pb2, summary_pb2
+        name = f"events.out.tfevents.{time.time():.0f}.{socket.gethostname()}.{os.getpid()}"
+        self.path = os.path.join(out, name)
+        self.file = open(self.path, "ab")  # noqa: SIM115 (closed by close())
+        self._write(event_pb2.Event(wall_time=time.time(), file_version="brain.Event:2"))
+        if purge_step is not None:
+            start = event_pb2.SessionLog(status=event_pb2.SessionLog.START)
+            self._write(event_pb2.Event(wall_time=time.time(), step=purge_step, session_log=start))
+
+    def _masked_crc(self, data: bytes) -> int:
+        crc = self._crc32c(data) & 0xFFFFFFFF
+        return (((crc >> 15) | (crc << 17)) + 0xA282EAD8) & 0xFFFFFFFF
+
+    def _write(self, event: Any) -> None:
+        data = event.SerializeToString()
+        header = struct.pack("<Q", len(data))
+        self.file.write(header + struct.pack("<I", self._masked_crc(header)))
+        self.file.write(data + struct.pack("<I", self._masked_crc(data)))
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        entry = self._summary_pb2.Summary.Value(tag=tag, simple_value=value)
+        summary = self._summary_pb2.Summary(value=[entry])
+        self._write(self._event_pb2.Event(wall_time=time.time(), step=int(step), summary=summary))
+
+    def flush(self) -> None:
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def _tensorboard(out: str, purge_step: int | None) -> EventFile | None:
     try:
-        from tensorboardX import SummaryWriter
+        import tensorboardX  # noqa: F401 (only its protos and CRC are used)
     except ImportError:  # optional: metrics.csv has everything
         return None
-    return SummaryWriter(logdir=out, purge_step=purge_step, flush_secs=30)
+    return EventFile(out, purge_step)
 
 
 class RunLog:
@@ -178,37 +249,62 @@ class RunLog:
 
         path = os.path.join(out, "metrics.csv")
         if resume and primary:  # cut metrics.csv back to the checkpoint
-            with open(path + ".tmp", "w", newline="") as f:
-                writer = csv.DictWriter(f, fieldnames=fields)
-                writer.writeheader()
-                writer.writerows([{k: csv_value(k, v) for k, v in r.items()} for r in rows])
+            with writing(path), open(path + ".tmp", "w", newline="") as f:
+                if fields:  # none: stopped before its first row (the header comes with it)
+                    writer = csv.DictWriter(f, fieldnames=fields)
+                    writer.writeheader()
+                    writer.writerows([{k: csv_value(k, v) for k, v in r.items()} for r in rows])
             os.replace(path + ".tmp", path)
         self.rows = rows
         purge = int(rows[-1]["env_steps"]) + 1 if rows else None
         self.tb = _tensorboard(out, purge_step=purge) if primary else None
-        self.bar = tqdm(total=total_steps, unit="step", unit_scale=True, disable=quiet)
-        self.bar.update(int(rows[-1]["env_steps"]) if rows else 0)
+        # ``initial``: the steps done before a resume are not counted in the rate.
+        done = int(rows[-1]["env_steps"]) if rows else 0
+        self.bar = tqdm(total=total_steps, initial=done, unit="step", unit_scale=True, disable=quiet)
         self.bar.set_description(description)
-        self.file = open(path, "a", newline="") if primary else open(os.devnull, "w")  # noqa: SIM115
+        self.path = path if primary else os.devnull
+        self.file = open(self.path, "a", newline="")  # noqa: SIM115 (closed by close())
         self.writer = csv.DictWriter(self.file, fieldnames=fields) if fields else None
+
+    def _widen(self, fields: list[str]) -> None:
+        """Rewrite ``metrics.csv`` with ``fields`` added to its header, the rows
+        so far leaving them empty (read back as NaN): a run resumed from a file
+        written before a metric was logged."""
+        assert self.writer is not None
+        header = [*self.writer.fieldnames, *fields]
+        self.file.close()
+        if self.path != os.devnull:
+            with open(self.path + ".tmp", "w", newline="") as f:
+                writer = csv.DictWriter(f, fieldnames=header, restval="")
+                writer.writeheader()
+                writer.writerows([{k: csv_value(k, v) for k, v in r.items()} for r in self.rows])
+            os.replace(self.path + ".tmp", self.path)
+        self.file = open(self.path, "a", newline="")  # noqa: SIM115 (closed by close())
+        self.writer = csv.DictWriter(self.file, fieldnames=header, restval="")
 
     def write(self, new_rows: Sequence[dict[str, float]]) -> None:
         """Append rows to ``metrics.csv`` (the header before the first) and to
-        TensorBoard, and flush both."""
-        for row in new_rows:
-            if self.writer is None:
-                fields = [*FIRST] + [k for k in row if k not in FIRST]
-                self.writer = csv.DictWriter(self.file, fieldnames=fields)
-                self.writer.writeheader()
-            self.writer.writerow({k: csv_value(k, v) for k, v in row.items()})
-            if self.tb is not None:
+        TensorBoard, and flush both; ``WriteError`` where a file cannot be written."""
+        with writing(self.path):
+            for row in new_rows:
+                if self.writer is None:
+                    fields = [*FIRST] + [k for k in row if k not in FIRST]
+                    self.writer = csv.DictWriter(self.file, fieldnames=fields)
+                    self.writer.writeheader()
+                new_fields = [k for k in row if k not in self.writer.fieldnames]
+                if new_fields:
+                    self._widen(new_fields)
+                self.writer.writerow({k: csv_value(k, v) for k, v in row.items()})
+                self.rows.append(row)
+            self.file.flush()
+        if self.tb is None:
+            return
+        with writing(self.tb.path):
+            for row in new_rows:
                 for key in tensorboard_keys(row):
                     if math.isfinite(row[key]):
                         group = "episode" if key in EPISODE_KEYS else "train"
                         self.tb.add_scalar(f"{group}/{key}", row[key], row["env_steps"])
-        self.rows += new_rows
-        self.file.flush()
-        if self.tb is not None:
             self.tb.flush()
 
     def progress(self, steps: int) -> None:
@@ -224,11 +320,14 @@ class RunLog:
 
     def sync(self) -> None:
         """Flush ``metrics.csv`` to disk (before a checkpoint that refers to it)."""
-        self.file.flush()
-        os.fsync(self.file.fileno())
+        with writing(self.path):
+            self.file.flush()
+            os.fsync(self.file.fileno())
 
     def close(self) -> None:
         self.bar.close()
-        self.file.close()
+        with writing(self.path):
+            self.file.close()
         if self.tb is not None:
-            self.tb.close()
+            with writing(self.tb.path):
+                self.tb.close()

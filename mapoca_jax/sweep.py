@@ -128,7 +128,9 @@ def train_grid(
 
     Returns (rows, timing): ``rows[m]`` are member ``m``'s per-update metrics rows
     (as in ``metrics.csv``; ``wall_time`` counts from the start of its group and
-    ``steps_per_second`` is the member's own env steps per second), and ``timing``
+    ``steps_per_second`` is the member's own env steps per second, ``diverged`` is 1
+    from a member's first non-finite metric or parameter on, where its metrics are
+    NaN: the other members go on unaffected), and ``timing``
     holds ``compile_seconds``, ``train_seconds`` and ``groups``.
     ``on_chunk(updates_done, num_updates)`` is called after every fetched chunk
     (for progress bars); with several groups both count over all groups.
@@ -152,20 +154,28 @@ def train_grid(
         hp = stack([h for h, _ in padded])
         keys = jnp.stack([jax.random.PRNGKey(s) for _, s in padded])
         t0 = time.perf_counter()
-        rs = init(keys, hp)
-        if update is None:
-            update = vmapped_update.lower(rs, hp).compile()
+        if update is None:  # compiled from the shapes: a grid too large is refused before init
+            update = vmapped_update.lower(jax.eval_shape(init, keys, hp), hp).compile()
+            distributed.check_fits(update, f"a group of {width} members")
             compile_seconds = time.perf_counter() - t0
             t0 = time.perf_counter()
+        rs = init(keys, hp)
 
         group_rows: list[list[dict[str, float]]] = [[] for _ in padded]
+        diverged_at: list[int | None] = [None] * len(padded)  # the first non-finite update
 
         def collect(
-            chunk: loop.Chunk, g: int = g, group_rows: list = group_rows, n: int = len(group)
+            chunk: loop.Chunk,
+            g: int = g,
+            group_rows: list = group_rows,
+            diverged_at: list = diverged_at,
+            n: int = len(group),
         ) -> None:
             steps_per_second = chunk.n * config.batch_size / chunk.seconds
             for m in range(n):
                 member_raw = {k: v[m] for k, v in chunk.raw.items()}  # [n updates]
+                if diverged_at[m] is None and (bad := loop.first_non_finite(member_raw)) is not None:
+                    diverged_at[m] = chunk.done + bad[0]
                 group_rows[m] += logger.chunk_rows(
                     member_raw,
                     trainer.env.info_keys,
@@ -188,9 +198,27 @@ def train_grid(
         )
         jax.block_until_ready(rs)
         train_seconds += time.perf_counter() - t0
-        rows.extend(group_rows[: len(group)])
+        finite = jax.device_get(jax.vmap(loop.all_finite)(rs.params))
+        for m in range(len(group)):
+            at = diverged_at[m]
+            if at is None and not finite[m]:  # only the last update's parameters are non-finite
+                at = config.num_updates - 1
+            rows.append(mark_diverged(group_rows[m], len(group_rows[m]) if at is None else at))
     timing = {"compile_seconds": compile_seconds, "train_seconds": train_seconds, "groups": len(groups)}
     return rows, timing
+
+
+def mark_diverged(rows: list[dict[str, float]], at: int) -> list[dict[str, float]]:
+    """A member's rows with ``diverged`` 0 before row ``at`` (its first non-finite
+    metric or parameter) and 1 from it on, where every metric but the counters and
+    timings is NaN: a diverged member's returns are not results."""
+    keep = ("update", "env_steps", *logger.TIMING_KEYS)
+    return [
+        {**r, "diverged": 0.0}
+        if i < at
+        else {**{k: (v if k in keep else math.nan) for k, v in r.items()}, "diverged": 1.0}
+        for i, r in enumerate(rows)
+    ]
 
 
 # -- summaries on the host ----------------------------------------------------------
@@ -325,11 +353,14 @@ def summarize_sweep(
     swept: Sequence[str],
 ) -> list[dict[str, Any]]:
     """One row per config: final return and success, mean and 95% interval over
-    seeds, best return first."""
+    seeds, best return first. A config with a diverged seed (``diverged`` counts
+    them) has NaN results and is ranked after every other."""
     table = []
     for (algo, c), runs in member_rows.items():
-        ret = t_interval([final_value(r, "episode_return") for r in runs])
-        suc = t_interval([final_value(r, "success_rate") for r in runs])
+        diverged = sum(1 for r in runs if r and r[-1].get("diverged", 0.0) == 1.0)
+        finals = [math.nan] if diverged else None
+        ret = t_interval(finals or [final_value(r, "episode_return") for r in runs])
+        suc = t_interval(finals or [final_value(r, "success_rate") for r in runs])
         suc_low, suc_high = (float(v) for v in clip_rate(suc[1], suc[2]))
         table.append(
             {
@@ -338,6 +369,7 @@ def summarize_sweep(
                 "config": c,
                 **values[algo, c],
                 "seeds": len(runs),
+                "diverged": diverged,
                 "return_mean": ret[0],
                 "return_low": ret[1],
                 "return_high": ret[2],
@@ -355,6 +387,10 @@ def format_table(table: Sequence[dict[str, Any]]) -> str:
     fmt = lambda m, lo, hi: f"{m:.3f} [{lo:.3f}, {hi:.3f}]"
     lines = [("config", "seeds", "final return [95% CI]", "final success [95% CI]")]
     for r in table:
+        if r["diverged"]:
+            what = f"diverged ({r['diverged']} of {r['seeds']} seeds)"
+            lines.append((r["label"], str(r["seeds"]), what, ""))
+            continue
         lines.append(
             (
                 r["label"],

@@ -21,6 +21,7 @@ import datetime
 import hashlib
 import json
 import os
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -30,31 +31,47 @@ import jax
 from flax import serialization
 
 from mapoca_jax import checkpoint, cli, distributed, logger, plot, stats
-from mapoca_jax.config import TrainConfig, load_config
+from mapoca_jax.config import HPARAM_NAMES, TrainConfig, load_config
+from mapoca_jax.lock import LockError, RunLock
 from mapoca_jax.loop import RunStopped, run_updates
 from mapoca_jax.trainer import RunnerState, Trainer, make_train, make_trainer
 
 __all__ = ["TrainConfig", "make_train", "run", "main", "build_parser", "RunStopped"]
 
 
-def run(config: TrainConfig, out: str, quiet: bool = False, resume: bool = False) -> list[dict[str, float]]:
+def run(
+    config: TrainConfig,
+    out: str,
+    quiet: bool = False,
+    resume: bool = False,
+    overwrite: bool = False,
+    lock: RunLock | None = None,
+) -> list[dict[str, float]]:
     """Train with chunked host logging; write config, metrics, TensorBoard events,
     resumable checkpoints, curves, summary and the final parameters into ``out``;
     returns the ``metrics.csv`` rows.
 
-    With ``resume``, continue from the latest checkpoint in ``out``. Raises
+    With ``resume``, continue from the latest checkpoint in ``out``. With
+    ``overwrite``, the files of a run already in ``out`` are removed (once the
+    program has compiled, so a refused config leaves them as they were). Raises
     ``checkpoint.CheckpointError`` (before writing anything) for a checkpoint that
     cannot be used, and ``RunStopped`` after a non-finite loss or parameter (the last
     good state is saved) or a Ctrl-C (the current state is saved).
 
     With ``config.devices`` other than 1 the environment batch is sharded over a
     device mesh (``mapoca_jax.distributed``); with several processes every process
-    calls ``run`` and only process 0 writes files."""
+    calls ``run`` and only process 0 writes files.
+
+    Process 0 holds the folder's lock (``mapoca_jax.lock``) from the moment the
+    program has compiled (or from before, where ``lock`` is given already held)
+    to the end; ``LockError`` if another process holds it."""
     ckpt = checkpoint.Checkpointer(os.path.join(out, "checkpoints"), keep=config.keep_checkpoints)
+    lock = lock or RunLock(out)
     try:
-        return _run(config, out, quiet, resume, ckpt)
+        return _run(config, out, quiet, resume, overwrite, ckpt, lock)
     finally:
         ckpt.close()  # orbax's threads would otherwise outlive the run
+        lock.release()
 
 
 def _compile(
@@ -68,6 +85,12 @@ def _compile(
     hp = config.hparams()
     template = jax.eval_shape(trainer.init, key, hp)
     init, update, hp, shardings = distributed.jit_trainer(trainer, key, hp, config.devices)
+    # One compiled update, called repeatedly: dispatch is asynchronous, so the
+    # host only waits when it fetches a chunk of metrics every ``log_every`` updates.
+    # It is compiled from the state's shapes, so that a batch too large for the
+    # device is refused before anything is allocated.
+    update = update.lower(template, hp).compile()
+    distributed.check_fits(update, f"the update of {config.num_envs:,} envs x {config.num_steps:,} steps")
     if resume:
         rs, _ = ckpt.restore(template, config)
         if shardings is not None:
@@ -76,20 +99,26 @@ def _compile(
     else:
         rs = init(key, hp)
         fields, rows = [], []
-    # One compiled update, called repeatedly: dispatch is asynchronous, so the
-    # host only waits when it fetches a chunk of metrics every ``log_every`` updates.
-    update = update.lower(rs, hp).compile()
     return rs, update, hp, fields, rows, time.perf_counter() - t0
 
 
 def _run(
-    config: TrainConfig, out: str, quiet: bool, resume: bool, ckpt: checkpoint.Checkpointer
+    config: TrainConfig,
+    out: str,
+    quiet: bool,
+    resume: bool,
+    overwrite: bool,
+    ckpt: checkpoint.Checkpointer,
+    lock: RunLock,
 ) -> list[dict[str, float]]:
     trainer = make_trainer(config)
     primary = jax.process_index() == 0
     quiet = quiet or not primary
     rs, update, hp, fields, rows, compile_time = _compile(trainer, config, out, resume, ckpt)
     if primary:
+        lock.acquire()
+        if overwrite and not resume:
+            clear_run(out)
         os.makedirs(out, exist_ok=True)
         _write_json(os.path.join(out, "config.json"), checkpoint.config_dict(config))
     log = logger.RunLog(
@@ -180,7 +209,8 @@ def _finish(
     if jax.process_index() != 0:
         return
     _write_bytes(os.path.join(out, "params.msgpack"), params_bytes)
-    plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"{config.algo} on {config.env}")
+    with logger.writing(os.path.join(out, "curves.png")):
+        plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"{config.algo} on {config.env}")
     _write_json(os.path.join(out, "summary.json"), summary)
     if not quiet:
         print(
@@ -191,14 +221,44 @@ def _finish(
         )
 
 
+# What a run writes into its folder (``*.tmp`` are its writes in progress).
+RUN_FILES = ("config.json", "metrics.csv", "curves.png", "summary.json", "params.msgpack")
+
+
+def holds_run(out: str) -> bool:
+    """Whether the folder ``out`` holds (part of) a training run."""
+    if not os.path.isdir(out):
+        return False
+    return any(_is_run_file(name) for name in os.listdir(out))
+
+
+def _is_run_file(name: str) -> bool:
+    base = name.removesuffix(".tmp")
+    return base in RUN_FILES or base == "checkpoints" or base.startswith("events.out.tfevents")
+
+
+def clear_run(out: str) -> None:
+    """Remove a run's files from ``out`` (``RUN_FILES``, checkpoints, TensorBoard
+    events), leaving anything else in the folder."""
+    if not os.path.isdir(out):
+        return
+    for name in os.listdir(out):
+        if _is_run_file(name):
+            path = os.path.join(out, name)
+            if os.path.isdir(path) and not os.path.islink(path):
+                shutil.rmtree(path)
+            else:
+                os.remove(path)
+
+
 def _write_json(path: str, value: Any) -> None:
-    with open(path + ".tmp", "w") as f:
+    with logger.writing(path), open(path + ".tmp", "w") as f:
         json.dump(value, f, indent=2)
     os.replace(path + ".tmp", path)
 
 
 def _write_bytes(path: str, data: bytes) -> None:
-    with open(path + ".tmp", "wb") as f:
+    with logger.writing(path), open(path + ".tmp", "wb") as f:
         f.write(data)
     os.replace(path + ".tmp", path)
 
@@ -225,6 +285,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="continue the run in RUN_DIR from its latest checkpoint (its config.json is used; "
         f"only {', '.join(cli.flag(k) for k in checkpoint.MAY_CHANGE)} may be given)",
     )
+    parser.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="replace the run already in --out (its files are removed once the new program "
+        "has compiled); with --resume, train the folder's config again from update 0",
+    )
     cli.add_compile_cache_flag(parser)
     multi = parser.add_argument_group("several processes (jax.distributed)")
     multi.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
@@ -244,28 +310,57 @@ def _initialize_processes(args: argparse.Namespace) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
-def _resumed_config(args: argparse.Namespace, given: set[str]) -> TrainConfig:
+def _resumed_config(args: argparse.Namespace, given: set[str]) -> tuple[TrainConfig, bool]:
     """The config of the run folder ``args.resume`` with the flags a resumed run may
-    change (``checkpoint.MAY_CHANGE``); ``ValueError`` for any other flag."""
+    change (``checkpoint.MAY_CHANGE``), and whether the run starts again from update
+    0: with ``--overwrite``, or when the folder has no checkpoint and its
+    ``metrics.csv`` holds fewer updates than one checkpoint interval (a run killed,
+    or out of memory, before its first checkpoint). ``ValueError`` for any other
+    flag, and for a folder without checkpoint that holds more."""
     if not os.path.isdir(args.resume):
         raise ValueError(f"--resume: no run folder {args.resume}")
-    extra = given - {"resume", "quiet", "compile_cache", *checkpoint.MAY_CHANGE}
+    extra = given - {"resume", "quiet", "compile_cache", "overwrite", *checkpoint.MAY_CHANGE}
     if extra:
         flags = ", ".join(sorted(cli.flag(k) for k in extra))
         raise ValueError(f"--resume takes the run's config from its config.json; drop {flags}")
-    config = load_config(args.resume)
-    config = dataclasses.replace(config, **{k: getattr(args, k) for k in checkpoint.MAY_CHANGE if k in given})
+    saved = load_config(args.resume)
+    config = dataclasses.replace(saved, **{k: getattr(args, k) for k in checkpoint.MAY_CHANGE if k in given})
     config.validate()  # before anything else reads the folder
-    steps = checkpoint.Checkpointer(os.path.join(args.resume, "checkpoints")).steps()
-    if not steps:
-        raise ValueError(f"--resume: no checkpoint in {os.path.join(args.resume, 'checkpoints')}")
+    cli.check_output_folder("--resume", args.resume)
+    where = os.path.join(args.resume, "checkpoints")
+    steps = checkpoint.Checkpointer(where).steps()
+    if args.overwrite or not steps:
+        logged = _logged_updates(os.path.join(args.resume, "metrics.csv"))
+        if not args.overwrite and logged >= config.checkpoint_every:
+            raise ValueError(
+                f"--resume: no checkpoint in {where}, though metrics.csv holds {logged} updates; "
+                f"add --overwrite to train {args.resume} again from update 0"
+            )
+        why = "--overwrite" if args.overwrite else f"no checkpoint in {where}"
+        print(f"{why}: training {args.resume} again from update 0 with its config.json", file=sys.stderr)
+        return config, True
     if config.num_updates < steps[-1]:
         raise ValueError(
             f"--total-steps {config.total_steps} is below the run's progress: its latest checkpoint "
             f"is at update {steps[-1]} ({steps[-1] * config.batch_size} steps)"
         )
-    cli.check_output_folder("--resume", args.resume)
-    return config
+    changed = [
+        f"{name} {getattr(saved, name):g} -> {getattr(config, name):g}"
+        for name in HPARAM_NAMES
+        if getattr(saved, name) != getattr(config, name)
+    ]
+    if changed:
+        print(f"resuming from update {steps[-1]} with {', '.join(changed)}", file=sys.stderr)
+    return config, False
+
+
+def _logged_updates(path: str) -> int:
+    """The number of rows of a ``metrics.csv`` (0 if there is none)."""
+    try:
+        with open(path, newline="") as f:
+            return max(sum(1 for _ in f) - 1, 0)
+    except OSError:
+        return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -276,8 +371,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         _initialize_processes(args)
         given = cli.explicit_flags(parser, argv)
+        restart = False
         if resume:
-            config, out = _resumed_config(args, given), args.resume
+            (config, restart), out = _resumed_config(args, given), args.resume
         else:
             config = cli.config_from_args(args, given)
             stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -285,19 +381,32 @@ def main(argv: Sequence[str] | None = None) -> int:
                 "runs", f"{config.env}-{config.algo}-s{config.seed}-{stamp}"
             )
             cli.check_output_folder("--out", out)
-            if os.path.exists(os.path.join(out, "metrics.csv")):
-                raise ValueError(
-                    f"run folder {out} already holds a run; choose another --out, or --resume it"
-                )
             if os.path.exists(os.path.join(out, "sweep.csv")):
                 raise ValueError(f"{out} holds a sweep (sweep.csv); choose another --out")
+            if holds_run(out) and not args.overwrite:
+                raise ValueError(
+                    f"run folder {out} already holds a run; choose another --out, --resume it, "
+                    "or replace it with --overwrite"
+                )
         config.validate()
-    except ValueError as err:
+        lock = RunLock(out)
+        if os.path.isdir(out) and jax.process_index() == 0:  # a run there: refuse before compiling
+            lock.acquire()
+    except ValueError as err:  # LockError too
         parser.fail(err)
     try:
-        run(config, out, quiet=args.quiet, resume=resume)
-    except (checkpoint.CheckpointError, logger.MetricsError) as err:
+        run(config, out, args.quiet, resume and not restart, args.overwrite or restart, lock)
+    except LockError as err:
         parser.fail(err)
+    except (
+        checkpoint.CheckpointError,
+        logger.MetricsError,
+        logger.WriteError,
+        distributed.DoesNotFit,
+    ) as err:
+        parser.fail(err)
+    except OSError as err:  # a write outside the run's own files (a full disk, a quota)
+        parser.fail(f"cannot write {err.filename or out}: {err.strerror or err}")
     except RunStopped as err:
         parser.exit(err.code, f"{parser.prog}: {'error: ' if err.code == 1 else ''}{err}\n")
     return 0

@@ -259,8 +259,14 @@ def make_trainer(config: TrainConfig) -> Trainer:
             return jax.lax.scan(lambda carry, mb: minibatch_step(carry, mb, hp), carry, shuffled)
 
         key, k_epochs = jax.random.split(rs.key)
+        # Adam's step size is ``hp``'s at every update (not only the one given at
+        # init), so a run resumed with another learning rate uses it.
+        learning_rate = jnp.asarray(hp.learning_rate, jnp.float32)
+        opt_state = rs.opt_state._replace(
+            hyperparams={**rs.opt_state.hyperparams, "learning_rate": learning_rate}
+        )
         (params, opt_state), metrics = jax.lax.scan(
-            epoch, (params, rs.opt_state), jax.random.split(k_epochs, config.num_epochs)
+            epoch, (params, opt_state), jax.random.split(k_epochs, config.num_epochs)
         )
         rs = rs.replace(params=params, opt_state=opt_state, key=key, update=rs.update + 1)
         metrics = jax.tree.map(jnp.mean, metrics)
