@@ -117,7 +117,7 @@ def test_hard_defaults():
     env = envs.make("dungeon_escape_hard")
     p = env.params
     assert (env.num_agents, env.num_dragons, p.size, env.obs_dim) == (5, 3, 9, 39)
-    assert (p.dragon_speed_min, p.dragon_speed_max, p.max_steps) == (0.1, 0.1, 300)
+    assert (p.dragon_speed_min, p.dragon_speed_max, p.max_steps, p.one_sacrifice) == (0.1, 0.1, 300, True)
 
 
 def test_hard_dragons_move_a_tenth_of_the_steps():
@@ -153,6 +153,32 @@ def test_hard_contact_rules():
     state = state.replace(dragon_alive=jnp.asarray([False, True, True]))
     tr = transition(key, state, jnp.asarray([RIGHT, NOOP, NOOP, NOOP, NOOP], jnp.int32))
     assert bool(tr.terminated) and float(tr.group_reward) == 0.0 and int(tr.state.alive.sum()) == 4
+
+
+@pytest.mark.parametrize("one_sacrifice", [True, False])
+def test_several_agents_on_the_key_dragon_at_once(one_sacrifice):
+    """In the original the first touch removes the key dragon, so one agent dies
+    and the next one finds the key: with ``one_sacrifice`` (the hard variant's
+    default) only the lowest slot of several agents stepping onto it dies, and the
+    other picks up the key in the same step. Without it (the easy variant's rule)
+    every agent on its cell dies. A chaser kills every agent on its cell either way."""
+    env = envs.make("dungeon_escape_hard", one_sacrifice=one_sacrifice)
+    RIGHT, LEFT, NOOP = 4, 3, 0
+    # Agents 1 and 3 step onto the key dragon at (4, 4); agents 0 and 2 onto a chaser at (2, 7).
+    state = _hard_state(env, [[1, 7], [3, 4], [3, 7], [5, 4], [0, 0]], [[4, 4], [2, 7], [8, 0]])
+    actions = jnp.asarray([RIGHT, RIGHT, LEFT, LEFT, NOOP], jnp.int32)
+    tr = jax.jit(env._transition)(jax.random.key(0), state, actions)
+    alive, has_key = np.asarray(tr.state.alive), np.asarray(tr.state.has_key)
+    assert float(tr.info["sacrifices"]) == 1.0 and not bool(tr.state.dragon_alive[0])
+    if one_sacrifice:
+        assert alive.tolist() == [False, False, False, True, True]
+        assert has_key.tolist() == [False, False, False, True, False] and not bool(tr.state.key_on_ground)
+        assert float(tr.info["key_picked"]) == 1.0 and not bool(tr.terminated)
+    else:
+        assert alive.tolist() == [False, False, False, False, True]
+        assert not has_key.any() and bool(tr.state.key_on_ground)
+    assert envs.make("dungeon_escape_hard").params.one_sacrifice
+    assert not envs.make("dungeon_escape").params.one_sacrifice
 
 
 def test_hard_scripted_policy_escapes():

@@ -17,7 +17,11 @@ Rules, in the order applied within one step
        walls).
     2. Contact: an agent on a dragon's cell dies. The key-carrying dragon (dragon 0)
        dies when touched and turns into the key where it stood (the sacrifice).
-       Chaser dragons (hard variant) survive contact.
+       With ``one_sacrifice`` (the hard variant) only one agent, the lowest slot,
+       dies when several reach the key dragon in the same step, as in the original,
+       where the first touch removes the dragon; the others stand on the key.
+       Chaser dragons (hard variant) survive contact and kill every agent on their
+       cell.
     3. A live agent on the key's cell picks it up (the lowest slot if several).
        A live agent with the key on the door cell: group reward +1, the episode
        ends (``success = 1``). A live agent on the portal cell dies.
@@ -35,8 +39,10 @@ Variants
     agents' speed, so that nearly every episode can be won), ``max_steps`` 50.
     ``dungeon_escape_hard``: the paper's hard version, 5 agents and 3 dragons of
     fixed speed 0.1; dragon 0 carries the key to the portal, dragons 1 and 2 chase
-    the nearest live agent; any dragon contact kills the agent; arena 9 x 9;
-    ``max_steps`` 300.
+    the nearest live agent; any dragon contact kills the agent, but one touch
+    only kills the key dragon (``one_sacrifice``); arena 9 x 9; ``max_steps``
+    300. The easy variant keeps the rule it has always had (every agent on the key
+    dragon's cell dies), so that its episodes are those of earlier versions.
 
 Scaling of the hard variant
     In the original all three dragons walk at 3 units/s, while an agent's run is a
@@ -64,9 +70,13 @@ episodes, ``jax.random.key(0)``)
     all on the cheapest paths around the chasers): success 97.7%, mean length
     20.5 steps (at most 88); nearly all its failures are holders caught by a
     chaser next to the key.
-    MA-POCA with the trainer's defaults (``python -m mapoca_jax.train --env
-    dungeon_escape_hard --total-steps 1000000 --seed 0``) passes a success rate
-    of 0.5 at 0.28M steps and ends at 0.75 (mean of the last 5% of updates).
+    Both figures are the same with and without ``one_sacrifice`` (to the 0.1%
+    shown). Before ``one_sacrifice``, MA-POCA with the trainer's defaults
+    (``python -m mapoca_jax.train --env dungeon_escape_hard --total-steps 2000000
+    --seed 0``) plateaued at a success rate of 0.76 from 0.8M steps on; in 27.5%
+    of its episodes several agents reached the key dragon in the same step and all
+    died, which ended 6% of them in failure. ``docs/paper_comparison`` has the
+    figures under the current rules.
 
 Observation of agent ``i`` (all egocentric; ``R = view_radius``; an entity is
 visible when its Chebyshev distance is at most ``R``; invisible entries are 0)
@@ -88,8 +98,9 @@ original's 7 actions include rotations, which a grid without headings does not n
 Parameters (``envs.make("dungeon_escape", **overrides)``)
     num_agents (3), num_chasers (0), size (7), view_radius (4),
     dragon_speed_min (0.2), dragon_speed_max (0.5), max_steps (50; the original's
-    3000 decisions in a far larger room). The hard variant's registered defaults:
-    num_agents 5, num_chasers 2, size 9, dragon speeds 0.1, max_steps 300.
+    3000 decisions in a far larger room), one_sacrifice (False). The hard variant's
+    registered defaults: num_agents 5, num_chasers 2, size 9, dragon speeds 0.1,
+    max_steps 300, one_sacrifice True.
 """
 
 from __future__ import annotations
@@ -115,6 +126,9 @@ class DungeonParams:
     dragon_speed_min: float = 0.2
     dragon_speed_max: float = 0.5
     max_steps: int = 50
+    # One agent dies when several touch the key dragon in one step (the original's
+    # first touch removes the dragon); False: every agent on its cell dies.
+    one_sacrifice: bool = False
 
     def validate(self) -> None:
         core.require(self.num_agents >= 2, f"num_agents must be >= 2, got {self.num_agents}")
@@ -193,11 +207,15 @@ class DungeonEscape(core.Env):
 
     # -- one step ------------------------------------------------------------------
     def _contact(self, s: DungeonState) -> tuple[DungeonState, jax.Array]:
-        """Agents on a live dragon's cell die; a touched key carrier drops the key."""
+        """Agents on a live dragon's cell die (of several on the key carrier's cell,
+        with ``one_sacrifice`` only the lowest slot); a touched key carrier drops
+        the key."""
         touch = jnp.all(s.agent_pos[:, None, :] == s.dragon_pos[None, :, :], axis=-1)  # [A, D]
         touch = touch & s.alive[:, None] & s.dragon_alive[None, :]
-        agent_dies = jnp.any(touch, axis=1)
         carrier_killed = jnp.any(touch[:, 0])
+        if self.params.one_sacrifice:
+            touch = touch.at[:, 0].set(touch[:, 0] & (jnp.arange(self.num_agents) == jnp.argmax(touch[:, 0])))
+        agent_dies = jnp.any(touch, axis=1)
         s = s.replace(
             alive=s.alive & ~agent_dies,
             dragon_alive=s.dragon_alive.at[0].set(s.dragon_alive[0] & ~carrier_killed),
@@ -432,5 +450,6 @@ register(
         dragon_speed_min=0.1,
         dragon_speed_max=0.1,
         max_steps=300,
+        one_sacrifice=True,
     ),
 )
