@@ -47,11 +47,11 @@ def _batch(key):
 def test_inactive_slots_get_no_gradient():
     algo = _mapoca()
     batch = _batch(jax.random.PRNGKey(5))
-    params = algo.init(jax.random.PRNGKey(0), batch.obs[0], batch.action[0], batch.active[0])
+    params = jax.jit(algo.init)(jax.random.PRNGKey(0), batch.obs[0], batch.action[0], batch.active[0])
     tgt = {"group_return": jax.random.normal(jax.random.PRNGKey(6), (M,))}
     hp = SimpleNamespace(vf_coef=jnp.float32(0.5))
     loss = lambda obs: algo.critic_loss(params, batch.replace(obs=obs), tgt, hp)[0]
-    g = np.asarray(jax.grad(loss)(batch.obs))
+    g = np.asarray(jax.jit(jax.grad(loss))(batch.obs))  # one program: op by op it took 3x as long
     active = np.asarray(batch.active)
     assert np.all(g[~active] == 0.0)
     assert np.any(g[active] != 0.0)

@@ -20,7 +20,8 @@ def _critic_and_params(A=4, D=6, U=3, hidden=32, max_agents=None, seed=0):
     critic = POCACritic(num_actions=U, max_agents=max_agents or A, hidden=hidden, layers=2, heads=4)
     k = jax.random.PRNGKey(seed)
     obs = jax.random.normal(k, (A, D))
-    params = critic.init(k, obs, jnp.zeros((A,), jnp.int32), jnp.ones((A,), bool))
+    # Jitted: one program compiles faster than the eager forward pass runs op by op.
+    params = jax.jit(critic.init)(k, obs, jnp.zeros((A,), jnp.int32), jnp.ones((A,), bool))
     return critic, params
 
 
@@ -37,8 +38,9 @@ def test_critic_is_permutation_invariant_over_agents():
     critic, params = _critic_and_params(A, D, U)
     obs, actions, active = _random_batch(jax.random.PRNGKey(1), 8, A, D, U)
     perm = jnp.array([3, 0, 4, 1, 2])
-    v, b = critic.apply(params, obs, actions, active)
-    vp, bp = critic.apply(params, obs[:, perm], actions[:, perm], active[:, perm])
+    apply = jax.jit(critic.apply)
+    v, b = apply(params, obs, actions, active)
+    vp, bp = apply(params, obs[:, perm], actions[:, perm], active[:, perm])
     np.testing.assert_allclose(vp, v, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(bp, b[:, perm], rtol=1e-5, atol=1e-5)
 
@@ -51,8 +53,8 @@ def test_critic_ignores_extra_inactive_slots_whatever_they_hold():
     obs_p = jnp.concatenate([obs, junk], axis=1)
     actions_p = jnp.concatenate([actions, jnp.ones((8, pad), jnp.int32)], axis=1)
     active_p = jnp.concatenate([active, jnp.zeros((8, pad), bool)], axis=1)
-    v, b = critic.apply(params, obs, actions, active)
-    vp, bp = critic.apply(params, obs_p, actions_p, active_p)
+    v, b = jax.jit(critic.apply)(params, obs, actions, active)
+    vp, bp = jax.jit(critic.apply)(params, obs_p, actions_p, active_p)
     np.testing.assert_allclose(vp, v, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(bp[:, :A], b, rtol=1e-5, atol=1e-5)
 
@@ -63,12 +65,13 @@ def test_counterfactual_sets_equal_attention_over_each_set_built_by_hand():
     k1, k2, k3 = jax.random.split(jax.random.PRNGKey(7), 3)
     own, other = jax.random.normal(k1, (2, A, H)), jax.random.normal(k2, (2, A, H))
     mask = jnp.array([[True, True, False, True], [False, True, True, True]])
-    params = rsa.init(k3, own, mask)
+    params = jax.jit(rsa.init)(k3, own, mask)
     fast = rsa.apply(params, own, other, counterfactual_sets(A), mask, method=ResidualSelfAttention.sets)
+    attend = jax.jit(rsa.apply)
     for j in range(A):
         entities = other.at[:, j].set(own[:, j])
-        np.testing.assert_allclose(fast[:, j], rsa.apply(params, entities, mask), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(fast[:, A], rsa.apply(params, own, mask), rtol=1e-5, atol=1e-5)  # the value's
+        np.testing.assert_allclose(fast[:, j], attend(params, entities, mask), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(fast[:, A], attend(params, own, mask), rtol=1e-5, atol=1e-5)  # the value's
 
 
 def _sets_both_ways(A, H=16, batch=6, qk_scale=1.0, seed=0):
@@ -209,9 +212,9 @@ def test_an_agent_with_no_available_action_takes_action_0_without_gradient_or_na
     actor = Actor(num_actions=5, hidden=8)
     obs = jax.random.normal(jax.random.PRNGKey(0), (4, 6))
     mask = jnp.array([[1, 1, 1, 1, 1], [0, 1, 0, 1, 0], [0, 0, 0, 0, 0], [0, 0, 0, 0, 1]], bool)
-    params = actor.init(jax.random.PRNGKey(1), obs, mask)
-    logits = actor.apply(params, obs, mask)
-    raw = actor.apply(params, obs, jnp.ones_like(mask))  # the network's own logits
+    params = jax.jit(actor.init)(jax.random.PRNGKey(1), obs, mask)
+    logits = jax.jit(actor.apply)(params, obs, mask)
+    raw = jax.jit(actor.apply)(params, obs, jnp.ones_like(mask))  # the network's own logits
     # an agent with an available action: exactly the masked logits as ever
     live = np.array([0, 1, 3])
     np.testing.assert_array_equal(logits[live], jnp.where(mask, raw, MASKED_LOGIT)[live])
@@ -222,15 +225,15 @@ def test_an_agent_with_no_available_action_takes_action_0_without_gradient_or_na
         lambda k: sample_categorical(k, jax.nn.softmax(logits, -1)),
         lambda k: uniform_policy(k, obs, mask),
     ):
-        actions = jax.vmap(policy)(keys)  # [2000, 4]
+        actions = jax.jit(jax.vmap(policy))(keys)  # [2000, 4]
         assert bool(jnp.all(jnp.take_along_axis(allowed[None], actions[..., None], -1)))
     assert int(jnp.argmax(logits[2])) == 0
 
     def logp_of_2(p):
         return jax.nn.log_softmax(actor.apply(p, obs, mask), -1)[2, 0]
 
-    assert float(logp_of_2(params)) == 0.0
-    grads = jax.grad(logp_of_2)(params)
+    assert float(jax.jit(logp_of_2)(params)) == 0.0
+    grads = jax.jit(jax.grad(logp_of_2))(params)
     assert all(bool(jnp.all(g == 0)) for g in jax.tree.leaves(grads))
     logp = jax.nn.log_softmax(logits, -1)
     entropy = -(jnp.exp(logp) * logp).sum(-1)

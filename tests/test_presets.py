@@ -206,10 +206,10 @@ def _check_mlagents(params):
 @pytest.mark.parametrize("algo", ["mapoca", "mapoca_absorbing", "coma", "ippo", "mappo"])
 def test_mlagents_init_draws_every_layer_as_ml_agents_does(algo):
     config = TrainConfig(algo=algo, num_envs=1, num_steps=10, num_minibatches=1, hidden=H, init="mlagents")
-    params = make_trainer(config).init(jax.random.PRNGKey(0), config.hparams()).params
+    params = jax.jit(make_trainer(config).init)(jax.random.PRNGKey(0), config.hparams()).params
     assert _check_mlagents(params) >= 6
     default = make_trainer(TrainConfig(**{**dataclass_fields(config), "init": "default"}))
-    default_params = default.init(jax.random.PRNGKey(0), config.hparams()).params
+    default_params = jax.jit(default.init)(jax.random.PRNGKey(0), config.hparams()).params
     assert jax.tree.structure(default_params) == jax.tree.structure(params)
     with pytest.raises(AssertionError):
         _check_mlagents(default_params)

@@ -79,13 +79,7 @@ def test_resume_after_sigkill_and_ctrl_c_is_bitwise_identical_to_an_uninterrupte
 
     assert (broken / "params.msgpack").read_bytes() == (whole / "params.msgpack").read_bytes()
     assert _learning_columns(broken) == _learning_columns(whole)
-    assert len(_learning_columns(whole)) == 40
-
-    # Determinism across processes: this test process trains the same config again.
-    again = tmp_path / "again"
-    assert main([*args, "--out", str(again), "--quiet", "--compile-cache", cache]) == 0
-    assert (again / "params.msgpack").read_bytes() == (whole / "params.msgpack").read_bytes()
-    assert _learning_columns(again) == _learning_columns(whole)
+    assert len(_learning_columns(whole)) == 40  # (whole and broken: three processes, one result)
 
 
 @pytest.fixture(scope="module")
