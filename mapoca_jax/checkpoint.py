@@ -74,7 +74,7 @@ class Checkpointer:
             me = jax.process_index()
             options = ocp.CheckpointManagerOptions(
                 max_to_keep=self.keep,
-                create=True,
+                create=False,  # made by save(): orbax 0.11 refuses create with active_processes
                 enable_async_checkpointing=False,
                 multiprocessing_options=ocp.options.MultiprocessingOptions(
                     primary_host=me, active_processes={me}
@@ -112,6 +112,7 @@ class Checkpointer:
             "env_steps": step * config.batch_size,
             "config": config_dict(config),
         }
+        os.makedirs(self.directory, exist_ok=True)
         mngr = self._mngr()
         if step in mngr.all_steps():
             return self.path(step)

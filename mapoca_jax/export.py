@@ -1,0 +1,167 @@
+"""A trained policy that leaves the project::
+
+    python -m mapoca_jax.export RUN_DIR --out actor/
+
+writes the run's actor as two serialized ``jax.export`` functions with its
+parameters inside, so that using it needs jax (and flatbuffers) but not this
+package:
+
+``greedy.jaxexport``
+    ``act(obs f32[n, D], action_mask bool[n, U]) -> int32[n]``: every agent's most
+    likely available action (action 0 for an agent with none).
+``sample.jaxexport``
+    ``act(key u32[2], obs, action_mask) -> int32[n]``: an action drawn from the
+    actor's probabilities with the threefry key whose data is ``key``
+    (``jax.random.key_data(jax.random.key(seed))``).
+``actor.onnx`` (with ``--onnx``; the ``[onnx]`` extra, through jax2onnx)
+    inputs ``obs`` f32[n, D] and ``action_mask`` bool[n, U]; outputs the greedy
+    actions int32[n] and the actor's probabilities f32[n, U] (to sample from).
+``policy.json``
+    what the functions expect: the environment and its parameters, ``obs_dim``,
+    ``num_actions``, ``num_agents``, the algorithm, the platforms, the sha256 of the
+    parameters and the versions that wrote it.
+
+``n`` is symbolic: any number of agents (or of environments times agents) in one
+call. The functions are lowered for CPU and CUDA (``--platforms``). Loading::
+
+    from jax import export
+    act = export.deserialize(open("actor/greedy.jaxexport", "rb").read())
+    actions = act.call(obs, action_mask)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from mapoca_jax import cli
+from mapoca_jax.algos.losses import sample_categorical
+from mapoca_jax.evaluate import load_actor
+
+PLATFORMS = ("cpu", "cuda")
+FILES = ("greedy.jaxexport", "sample.jaxexport", "policy.json")
+
+
+def actor_functions(actor: Any, actor_params: Any) -> tuple[Any, Any]:
+    """``(greedy, sample)``: the actor with its parameters closed over, as the two
+    functions that are exported (also what the tests compare them with)."""
+
+    def greedy(obs: jax.Array, action_mask: jax.Array) -> jax.Array:
+        return jnp.argmax(actor.apply(actor_params, obs, action_mask), -1).astype(jnp.int32)
+
+    def sample(key_data: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
+        key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
+        probs = jax.nn.softmax(actor.apply(actor_params, obs, action_mask), -1)
+        return sample_categorical(key, probs).astype(jnp.int32)
+
+    return greedy, sample
+
+
+def export_actor(
+    run_dir: str, out: str, platforms: Sequence[str] = PLATFORMS, onnx: bool = False
+) -> dict[str, Any]:
+    """Write ``FILES`` (and ``actor.onnx`` with ``onnx``) for the run in ``run_dir``
+    into the folder ``out``; returns the contents of ``policy.json``. ``ValueError``
+    for a run without parameters, a platform jax cannot lower for, or a missing
+    optional package."""
+    from flax import serialization
+    from jax import export
+
+    trainer, actor_params = load_actor(run_dir)
+    env = trainer.env
+    greedy, sample = actor_functions(trainer.actor, actor_params)
+    (n,) = export.symbolic_shape("n")
+    obs = jax.ShapeDtypeStruct((n, env.obs_dim), jnp.float32)
+    mask = jax.ShapeDtypeStruct((n, env.num_actions), jnp.bool_)
+    key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    try:
+        exported = {
+            "greedy.jaxexport": export.export(jax.jit(greedy), platforms=tuple(platforms))(obs, mask),
+            "sample.jaxexport": export.export(jax.jit(sample), platforms=tuple(platforms))(key, obs, mask),
+        }
+        blobs = {name: bytes(e.serialize()) for name, e in exported.items()}
+    except ImportError as err:  # serialization needs flatbuffers
+        raise ValueError(f"{err}; pip install 'mapoca-jax[export]'") from None
+    except (ValueError, NotImplementedError) as err:
+        raise ValueError(f"cannot export for {', '.join(platforms)}: {str(err).splitlines()[0]}") from None
+    if onnx:
+        blobs["actor.onnx"] = _onnx(trainer.actor, actor_params, obs, mask)
+    config = trainer.config
+    meta = {
+        "env": config.env,
+        "env_kwargs": dict(config.env_kwargs),
+        "algo": config.algo,
+        "obs_dim": env.obs_dim,
+        "num_actions": env.num_actions,
+        "num_agents": env.num_agents,
+        "platforms": list(platforms),
+        "functions": {
+            "greedy.jaxexport": "act(obs f32[n, obs_dim], action_mask bool[n, num_actions]) -> int32[n]",
+            "sample.jaxexport": "act(key u32[2], obs, action_mask) -> int32[n] (threefry key data)",
+        },
+        "actor_params_sha256": hashlib.sha256(serialization.to_bytes(actor_params)).hexdigest(),
+        "jax": jax.__version__,
+        "run": os.path.abspath(run_dir),
+    }
+    os.makedirs(out, exist_ok=True)
+    for name, blob in blobs.items():
+        _write(os.path.join(out, name), blob)
+    _write(os.path.join(out, "policy.json"), json.dumps(meta, indent=2).encode())
+    return meta
+
+
+def _onnx(actor: Any, actor_params: Any, obs: Any, mask: Any) -> bytes:
+    """The actor as an ONNX model: ``(obs, action_mask) -> (action, probs)``."""
+    try:
+        from jax2onnx import to_onnx
+    except ImportError:
+        raise ValueError("--onnx needs jax2onnx; pip install 'mapoca-jax[onnx]'") from None
+
+    def act(obs: jax.Array, action_mask: jax.Array) -> tuple[jax.Array, jax.Array]:
+        logits = actor.apply(actor_params, obs, action_mask)
+        return jnp.argmax(logits, -1).astype(jnp.int32), jax.nn.softmax(logits, -1)
+
+    model = to_onnx(act, [obs, mask], input_names=["obs", "action_mask"], output_names=["action", "probs"])
+    return model.SerializeToString()
+
+
+def _write(path: str, data: bytes) -> None:
+    with open(path + ".tmp", "wb") as f:
+        f.write(data)
+    os.replace(path + ".tmp", path)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = cli.Parser(prog="python -m mapoca_jax.export", description=__doc__.splitlines()[0])
+    parser.add_argument("run", metavar="RUN_DIR", help="a run folder written by mapoca_jax.train")
+    parser.add_argument("--out", required=True, help="folder for the exported actor")
+    parser.add_argument(
+        "--platforms", nargs="+", default=list(PLATFORMS), choices=["cpu", "cuda", "rocm", "tpu"]
+    )
+    parser.add_argument("--onnx", action="store_true", help="also write actor.onnx (the [onnx] extra)")
+    args = parser.parse_args(argv)
+    try:
+        if not os.path.isdir(args.run):
+            raise ValueError(f"no run folder {args.run}")
+        cli.check_output_folder("--out", args.out)
+        if os.path.isdir(args.out) and set(os.listdir(args.out)) - {*FILES, "actor.onnx"}:
+            raise ValueError(f"--out {args.out} holds other files; choose an empty or new folder")
+        meta = export_actor(args.run, args.out, args.platforms, onnx=args.onnx)
+    except ValueError as err:
+        parser.fail(err)
+    print(
+        f"wrote {args.out}: greedy and sampled actor of {meta['algo']} on {meta['env']} "
+        f"(obs {meta['obs_dim']}, {meta['num_actions']} actions; {', '.join(meta['platforms'])})"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
