@@ -209,8 +209,14 @@ def plot_groups(
         fig.legend(handles, labels, loc="outside lower center", ncol=ncol, fontsize=8, frameon=False)
     if title:
         fig.suptitle(title)
-    fig.savefig(out, dpi=110)
-    plt.close(fig)
+    # Written beside and renamed: a kill or a full disk leaves the old image or the new one.
+    try:
+        fig.savefig(out + ".tmp", dpi=110, format=os.path.splitext(out)[1][1:].lower() or "png")
+        os.replace(out + ".tmp", out)
+    finally:
+        plt.close(fig)
+        if os.path.exists(out + ".tmp"):
+            os.remove(out + ".tmp")
 
 
 def plot_runs(

@@ -152,3 +152,24 @@ def test_the_band_of_a_rate_stays_in_0_1():
     np.testing.assert_allclose(high, [0.25, 0.7, 1.0])
     low, _ = plot.band("episode_return", mean, half)
     np.testing.assert_allclose(low, mean - half)
+
+
+def test_a_failed_write_leaves_the_old_image(tmp_path, monkeypatch):
+    """The image is written beside and renamed: a write that fails half-way (a full
+    disk) leaves the previous image whole and no temporary file."""
+    from matplotlib.figure import Figure
+
+    make_run(tmp_path / "r", "mapoca", 0)
+    out = tmp_path / "curves.png"
+    plot.plot_runs([str(tmp_path / "r")], str(out))
+    before = out.read_bytes()
+
+    def half_then_full(self, fname, **kwargs):
+        with open(fname, "wb") as f:
+            f.write(b"\x89PNG half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", half_then_full)
+    with pytest.raises(OSError, match="No space left"):
+        plot.plot_runs([str(tmp_path / "r")], str(out))
+    assert out.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["curves.png", "r"]
