@@ -6,9 +6,9 @@ Each of ``--episodes`` vmapped environments plays its first complete episode
 with the run's actor, once with the most likely action of every agent
 ("greedy") and once with actions sampled from the policy ("sampled"). Returns
 are team returns (``group_reward + sum of individual rewards``); the interval
-of a mean return is the normal one (``1.96 s / sqrt(n)``), that of a success
-rate is Wilson's score interval (both in ``mapoca_jax.stats``); the episodes are
-played by ``mapoca_jax.rollout.first_episodes``. The parameters come from ``RUN_DIR/params.msgpack``
+of a mean return is the Student-t one, as everywhere in the package, that of a
+success rate Wilson's score interval (both in ``mapoca_jax.stats``); the episodes
+are played by ``mapoca_jax.rollout.first_episodes``. The parameters come from ``RUN_DIR/params.msgpack``
 (a finished run) or else from the latest checkpoint of a run in progress.
 """
 
@@ -21,11 +21,12 @@ from collections.abc import Sequence
 from typing import Any
 
 import jax
+import numpy as np
 
 from mapoca_jax import checkpoint, cli
 from mapoca_jax.config import check_seed, load_config
 from mapoca_jax.rollout import actor_policy, first_episodes, record
-from mapoca_jax.stats import normal_interval, wilson_interval
+from mapoca_jax.stats import t_interval, wilson_interval
 from mapoca_jax.trainer import Trainer, make_trainer
 
 MAX_EPISODES = 1_000_000  # per mode, all vmapped at once
@@ -67,7 +68,8 @@ def evaluate(
     for mode in ("greedy", "sampled"):
         policy = actor_policy(trainer.actor, actor_params, greedy=mode == "greedy")
         r = first_episodes(trainer.env, jax.random.PRNGKey(seed), episodes, policy)
-        ret, half = normal_interval(r["return"])
+        ret, low_ret, _ = t_interval(np.asarray(r["return"]).tolist())
+        half = ret - low_ret
         low, high = wilson_interval(float(r["success"].sum()), episodes)
         report[mode] = {
             "episodes": episodes,

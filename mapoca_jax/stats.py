@@ -1,9 +1,9 @@
 """The few statistics every report of this package uses, in one place: the
-"final" value of a run, trailing-mean smoothing of a curve, and the intervals:
-the 95% Student-t interval of a mean over seeds (plots, sweeps), the normal
-interval of a mean over many episodes and Wilson's interval of a success rate
-(evaluation). The interval of a rate (a column of ``RATE_COLUMNS``) is clipped
-to [0, 1] (``clip_rate``)."""
+"final" value of a run, trailing-mean smoothing of a curve, and the two intervals:
+the 95% Student-t interval of a mean (over seeds in plots, sweeps and the paper
+comparison; over episodes in evaluation) and Wilson's 95% interval of a success
+rate (evaluation, from ``scipy.stats``). The interval of a rate (a column of
+``RATE_COLUMNS``) is clipped to [0, 1] (``clip_rate``)."""
 
 from __future__ import annotations
 
@@ -69,18 +69,10 @@ def t_interval(values: Sequence[float]) -> tuple[float, float, float]:
     return float(mean[0]), float(mean[0] - half[0]), float(mean[0] + half[0])
 
 
-def normal_interval(x: np.ndarray, z: float = 1.96) -> tuple[float, float]:
-    """Mean of ``x [n]`` and the half-width of its normal interval ``z s / sqrt(n)``
-    (95% for the default ``z``; NaN for fewer than two values)."""
-    x = np.asarray(x, np.float64)
-    half = z * x.std(ddof=1) / math.sqrt(len(x)) if len(x) > 1 else math.nan
-    return float(x.mean()), float(half)
+def wilson_interval(successes: float, n: int) -> tuple[float, float]:
+    """Wilson's 95% score interval ``(low, high)`` of a success probability from
+    ``successes`` of ``n`` trials (``scipy.stats.binomtest``), within [0, 1]."""
+    from scipy.stats import binomtest
 
-
-def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
-    """Wilson's score interval ``(low, high)`` of a success probability from
-    ``successes`` of ``n`` trials (95% for the default ``z``), clipped to [0, 1]."""
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    ci = binomtest(round(successes), n).proportion_ci(0.95, method="wilson")
+    return float(max(0.0, ci.low)), float(min(1.0, ci.high))

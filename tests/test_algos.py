@@ -561,11 +561,12 @@ def test_mapoca_critic_does_not_see_dead_slots_but_its_absorbing_ablation_does()
 # final policy and a random one (the same actor with all parameters zero: uniform
 # over the available actions) measured on the same ~2,000 episodes' worth of steps.
 # MA-POCA's own run is test_train's. The MLP critics are cheap, so they train three
-# seeds at once and the mean decides; the attention critic of the ablation costs
-# ten times as much per step and learns reliably (0.41 to 0.65 over seeds 0-2), so
-# it trains one.
+# seeds at once and the mean decides. The absorbing ablation's attention critic
+# costs ten times as much per step; it shares MA-POCA's critic and loss code (its
+# inputs are tested above), and its learning is shown by the paper comparison
+# (docs/paper_comparison), not here.
 LEARN = dict(total_steps=98_304, num_envs=32, num_steps=64, num_minibatches=2, hidden=32)
-SEEDS = {"mapoca_absorbing": 1, "coma": 3, "ippo": 3, "mappo": 3}
+SEEDS = {"coma": 3, "ippo": 3, "mappo": 3}
 # COMA's Q critic learns too slowly at width 32 to beat random within this budget
 # (seeds 0-8 averaged 0.004 to 0.012 success with the spawned flag in its input,
 # 0.033 before it, carried by one seed); at the default width 64 seeds 0-8 average
@@ -598,7 +599,7 @@ def evaluate():
     return lambda params: float(success_rate(params, jax.random.PRNGKey(12345)))
 
 
-@pytest.mark.parametrize("name", ["mapoca_absorbing", "coma", "ippo", "mappo"])
+@pytest.mark.parametrize("name", ["coma", "ippo", "mappo"])
 def test_every_baseline_beats_a_random_policy_on_dungeon_escape(name, evaluate):
     config = TrainConfig(algo=name, **{**LEARN, "hidden": WIDTH.get(name, LEARN["hidden"])})
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(SEEDS[name]))

@@ -122,14 +122,6 @@ def test_spawned_marks_every_new_agent_and_only_live_ones(name):
     assert np.any(done), "the rollout spans an auto-reset"
 
 
-@pytest.mark.parametrize("name", envs.names())
-def test_same_key_same_episode(name):
-    a = _rollout(name, 3, steps=20, num_envs=4)
-    b = _rollout(name, 4 - 1, steps=20, num_envs=4)
-    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
-        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
-
-
 # Every task with the trainer's keys (unsafe_rbg, whose batch keys ``split_keys``
 # draws differently), one with legacy keys too: the keys reach the tasks only
 # through ``split_keys``, whose own test covers each PRNG.
@@ -137,6 +129,8 @@ def test_same_key_same_episode(name):
     "name, impl", [(name, "unsafe_rbg") for name in envs.names()] + [("dungeon_escape", None)]
 )
 def test_step_batch_equals_stepping_and_resetting_each_env(name, impl):
+    """Also: the same key gives the same episodes (a second rollout), and another
+    key other ones."""
     steps = envs.make(name).max_steps + 10  # past the first time limit: every env resets
     a = _rollout(name, 5, steps=steps, num_envs=4, how="reference", impl=impl)
     b = _rollout(name, 5, steps=steps, num_envs=4, how="step_batch", impl=impl)
@@ -144,6 +138,11 @@ def test_step_batch_equals_stepping_and_resetting_each_env(name, impl):
     assert np.any(np.asarray(ts.done)) and not np.all(np.asarray(ts.done))  # both branches taken
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    again = _rollout(name, 5, steps=steps, num_envs=4, how="step_batch", impl=impl)
+    for x, y in zip(jax.tree.leaves(again), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    other = _rollout(name, 6, steps=steps, num_envs=4, how="step_batch", impl=impl)
+    assert not np.array_equal(np.asarray(other[1][0].obs), np.asarray(b[1][0].obs))
 
 
 def test_make_rejects_unknown_names_and_values():
@@ -172,7 +171,7 @@ def test_render_cli_writes_a_gif(tmp_path):
 @pytest.mark.parametrize("name", envs.names())
 def test_render_returns_an_rgb_frame(name):
     env = envs.make(name)
-    state, _ = env.reset(jax.random.PRNGKey(0))
+    state, _ = jax.jit(env.reset)(jax.random.PRNGKey(0))
     frame = env.render(state)
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
 

@@ -22,7 +22,7 @@ from mapoca_jax.train import main as train
 def exported(tmp_path_factory):
     root = tmp_path_factory.mktemp("export")
     run = root / "run"
-    assert train(flags({**TINY, "algo": "ippo", "env": "baton_pass"}) + ["--out", str(run), "--quiet"]) == 0
+    assert train(flags({**TINY, "algo": "ippo"}) + ["--out", str(run), "--quiet"]) == 0
     assert export.main([str(run), "--out", str(root / "actor")]) == 0
     return run, root / "actor"
 
@@ -63,7 +63,7 @@ def test_policy_json_says_what_the_functions_expect(exported):
     run, out = exported
     meta = json.loads((out / "policy.json").read_text())
     trainer, _ = load_actor(str(run))
-    assert (meta["env"], meta["algo"]) == ("baton_pass", "ippo")
+    assert (meta["env"], meta["algo"]) == ("dungeon_escape", "ippo")
     assert (meta["obs_dim"], meta["num_actions"]) == (trainer.env.obs_dim, trainer.env.num_actions)
     assert meta["platforms"] == ["cpu", "cuda"] and sorted(os.listdir(out)) == sorted(export.FILES)
 

@@ -254,7 +254,7 @@ def test_sigterm_saves_and_the_resumed_run_is_bitwise_the_uninterrupted_one(run_
 
 
 # -- one writer per run folder ------------------------------------------------------------
-def test_one_writer_per_run_folder_and_a_dead_holder_is_taken_over(tmp_path):
+def test_one_writer_per_run_folder_and_a_dead_holder_is_taken_over(tmp_path, capsys):
     """A second process on a folder in use (``--resume`` of a running run, an
     ``--overwrite`` of it) stops with one line naming the holder; once the holder
     is killed its lock is stale, and the next process takes it over."""
@@ -270,11 +270,15 @@ def test_one_writer_per_run_folder_and_a_dead_holder_is_taken_over(tmp_path):
             assert holder.poll() is None and time.monotonic() < deadline, holder.communicate()[1][-2000:]
             time.sleep(0.05)
         assert (run / ".lock").read_text().split()[0] == str(holder.pid)
-        for args in (["--resume", str(run)], [*long, "--out", str(run), "--overwrite"]):
-            second = train_process(args, cache)
-            _, err = second.communicate(timeout=240)
-            assert second.returncode == 2, err[-2000:]
-            assert f"is in use by process {holder.pid}" in err and err.count("\n") == 1, err
+        second = train_process(["--resume", str(run)], cache)
+        _, err = second.communicate(timeout=240)
+        assert second.returncode == 2, err[-2000:]
+        assert f"is in use by process {holder.pid}" in err and err.count("\n") == 1, err
+        # An --overwrite of it, from this (third) process.
+        with pytest.raises(SystemExit) as exc:
+            main([*long, "--out", str(run), "--overwrite", "--quiet"])
+        assert exc.value.code == 2
+        assert f"is in use by process {holder.pid}" in capsys.readouterr().err
     finally:
         holder.kill()
         holder.wait(timeout=60)

@@ -230,8 +230,9 @@ def test_wilson_interval_and_mean_interval():
     assert high == 1.0 and low == pytest.approx(0.7225, abs=1e-4)
     low, high = stats.wilson_interval(50, 100)
     assert (low, high) == pytest.approx((0.4038, 0.5962), abs=1e-4)
-    mean, half = stats.normal_interval(np.array([1.0, 2.0, 3.0, 4.0]))
-    assert mean == 2.5 and half == pytest.approx(1.96 * np.std([1, 2, 3, 4], ddof=1) / 2)
+    # The mean's interval is Student's t, over episodes as over seeds (t_3 = 3.182).
+    mean, low, high = stats.t_interval([1.0, 2.0, 3.0, 4.0])
+    assert mean == 2.5 and high - mean == pytest.approx(3.1824 * np.std([1, 2, 3, 4], ddof=1) / 2, rel=1e-4)
 
 
 def test_uniform_policy_first_episodes_match_the_random_success_rate():

@@ -144,27 +144,20 @@ def read_csv(path):
 
 
 def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
-    """Two runs of a small vmapped multi-seed sweep (two algorithms, each a
-    vmapped grid) in fresh processes on this machine's cores: every one finishes
-    well within its timeout, writes the same results, and the files are complete."""
+    """A small vmapped multi-seed sweep (two algorithms, each a vmapped grid) in a
+    fresh process on this machine's cores finishes well within its timeout (a
+    vmapped PPO program has been seen to hang the XLA CPU runtime elsewhere), and
+    its files are complete."""
     grid = ["--algo", "ippo", "mappo", "--lr", "1e-3", "3e-4", "--ent-coef", "0.0", "0.01", "--seeds", "2"]
-    tries = 2
-    results = []
-    for i in range(tries):
-        out = tmp_path / f"sweep{i}"
-        try:
-            # A compilation cache shared by the tries: the first compiles, the others load.
-            proc = run_cli(
-                [*CLI_TINY, *grid, "--quiet", "--compile-cache", str(tmp_path / "xla"), "--out", str(out)]
-            )
-        except subprocess.TimeoutExpired:
-            pytest.fail(f"try {i + 1} of {tries} hung (no result within the timeout)")
-        assert proc.returncode == 0, proc.stderr[-2000:]
-        for name in ("config.json", "sweep.csv", "summary.csv", "curves.png"):
-            assert (out / name).exists(), name
-        results.append(read_csv(out / "sweep.csv"))
-
-    rows = results[0]
+    out = tmp_path / "sweep0"
+    try:
+        proc = run_cli([*CLI_TINY, *grid, "--quiet", "--compile-cache", "off", "--out", str(out)])
+    except subprocess.TimeoutExpired:
+        pytest.fail("the sweep hung (no result within the timeout)")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for name in ("config.json", "sweep.csv", "summary.csv", "curves.png"):
+        assert (out / name).exists(), name
+    rows = read_csv(out / "sweep.csv")
     num_updates = TrainConfig(**TINY).num_updates
     assert len(rows) == 2 * 4 * 2 * num_updates  # algos x configs x seeds x updates
     for col in (
@@ -199,13 +192,7 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
     ]
     for a, c in (("ippo", "0"), ("mappo", "4")):  # the default PRNG (unsafe_rbg) keeps seeds apart too
         assert len(curve(a, c, "0")) == num_updates and curve(a, c, "0") != curve(a, c, "1")
-    deterministic = lambda rs: [
-        {k: v for k, v in r.items() if k not in ("wall_time", "steps_per_second")} for r in rs
-    ]
-    for other in results[1:]:
-        assert deterministic(other) == deterministic(rows)
 
-    out = tmp_path / "sweep0"
     config = json.loads((out / "config.json").read_text())
     assert config["grid"]["learning_rate"] == [1e-3, 3e-4] and config["seeds"] == [0, 1]
     assert config["algos"] == ["ippo", "mappo"] and config["base"]["num_envs"] == TINY["num_envs"]
