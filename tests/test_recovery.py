@@ -129,6 +129,20 @@ def test_a_diverged_run_resumes_with_another_learning_rate(tmp_path, capsys):
     assert (config.learning_rate, config.ent_coef) == (1e-3, 0.02)
 
 
+def test_a_sweep_folder_is_not_a_run_to_resume_or_evaluate(tmp_path, capsys):
+    from mapoca_jax import evaluate
+
+    out = tmp_path / "sweep"
+    argv = flags(TINY_GRID) + ["--algo", "ippo", "--seeds", "1", "--out", str(out), "--quiet"]
+    assert sweep.main(argv) == 0
+    before = sorted(os.listdir(out))
+    _fails_with(capsys, ["--resume", str(out)], "is a sweep folder (sweep.csv), not a run folder")
+    with pytest.raises(SystemExit) as exc:
+        evaluate.main([str(out)])
+    assert exc.value.code == 2 and "is a sweep folder" in capsys.readouterr().err
+    assert sorted(os.listdir(out)) == before
+
+
 def test_structural_fields_still_cannot_change_on_resume(run_dir, tmp_path, capsys):
     run = _copy(run_dir, tmp_path)
     _fails_with(capsys, ["--resume", str(run), "--num-envs", "16"], "drop --num-envs")
