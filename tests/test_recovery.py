@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from conftest import TINY, TINY_GRID
 from training_processes import flags
+from training_processes import train_fails_with as _fails_with
 
 from mapoca_jax import distributed, sweep
 from mapoca_jax.config import TrainConfig, load_config
@@ -23,16 +24,6 @@ from mapoca_jax.train import main
 
 # Where the algorithm does not matter: independent PPO compiles several times faster.
 FAST = {**TINY, "algo": "ippo"}
-
-
-def _fails_with(capsys, argv, message, code=2):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    err = capsys.readouterr().err
-    assert exc.value.code == code, err
-    assert message in err, err
-    assert err.count("\n") == 1 and "Traceback" not in err
-    return err
 
 
 def _rows(run) -> list[dict[str, str]]:

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from conftest import TINY
 from training_processes import flags, train_process
+from training_processes import train_fails_with as _fails_with
 
 from mapoca_jax import checkpoint, envs, evaluate, rollout, stats
 from mapoca_jax.config import load_config
@@ -95,16 +96,6 @@ def _copy(run, tmp_path):
     dst = tmp_path / "copy"
     shutil.copytree(run, dst)
     return dst
-
-
-def _fails_with(capsys, argv, message, code=2):
-    with pytest.raises(SystemExit) as exc:
-        main(argv)
-    err = capsys.readouterr().err
-    assert exc.value.code == code, err
-    assert message in err, err
-    assert err.count("\n") == 1 and "Traceback" not in err
-    return err
 
 
 def test_a_checkpoint_is_the_whole_learner_state_and_the_last_k_are_kept(finished_run):

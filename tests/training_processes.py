@@ -1,5 +1,5 @@
-"""Shared by the tests that train in other processes: flags from a dict, and a
-``python -m mapoca_jax.train`` child process."""
+"""Shared by the tests that train: flags from a dict, a ``python -m
+mapoca_jax.train`` child process, and the check of a one-line refusal."""
 
 import os
 import subprocess
@@ -24,3 +24,19 @@ def train_process(args: list[str], cache: str, devices: int | None = None) -> su
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+def train_fails_with(capsys, argv: list[str], message: str, code: int = 2) -> str:
+    """``python -m mapoca_jax.train ARGV`` in this process exits with ``code`` and
+    one line of stderr holding ``message`` (no traceback); returns that line."""
+    import pytest
+
+    from mapoca_jax.train import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exc.value.code == code, err
+    assert message in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    return err
