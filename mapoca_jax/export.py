@@ -139,11 +139,18 @@ def _write(path: str, data: bytes) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = cli.Parser(prog="python -m mapoca_jax.export", description=__doc__.splitlines()[0])
+    parser = cli.Parser(
+        prog="python -m mapoca_jax.export",
+        description="Export a run's actor as jax.export functions (and ONNX) that run without this package.",
+    )
     parser.add_argument("run", metavar="RUN_DIR", help="a run folder written by mapoca_jax.train")
     parser.add_argument("--out", required=True, help="folder for the exported actor")
     parser.add_argument(
-        "--platforms", nargs="+", default=list(PLATFORMS), choices=["cpu", "cuda", "rocm", "tpu"]
+        "--platforms",
+        nargs="+",
+        default=list(PLATFORMS),
+        choices=["cpu", "cuda", "rocm", "tpu"],
+        help="the platforms to lower for",
     )
     parser.add_argument("--onnx", action="store_true", help="also write actor.onnx (the [onnx] extra)")
     args = parser.parse_args(argv)
