@@ -41,7 +41,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from mapoca_jax import cli
+from mapoca_jax import cli, logger
 from mapoca_jax.algos.losses import sample_categorical
 from mapoca_jax.evaluate import load_actor
 
@@ -112,8 +112,8 @@ def export_actor(
     }
     os.makedirs(out, exist_ok=True)
     for name, blob in blobs.items():
-        _write(os.path.join(out, name), blob)
-    _write(os.path.join(out, "policy.json"), json.dumps(meta, indent=2).encode())
+        logger.write_atomic(os.path.join(out, name), blob)
+    logger.write_atomic(os.path.join(out, "policy.json"), json.dumps(meta, indent=2).encode())
     return meta
 
 
@@ -130,12 +130,6 @@ def _onnx(actor: Any, actor_params: Any, obs: Any, mask: Any) -> bytes:
 
     model = to_onnx(act, [obs, mask], input_names=["obs", "action_mask"], output_names=["action", "probs"])
     return model.SerializeToString()
-
-
-def _write(path: str, data: bytes) -> None:
-    with open(path + ".tmp", "wb") as f:
-        f.write(data)
-    os.replace(path + ".tmp", path)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -131,6 +131,15 @@ def writing(path: str):
         raise WriteError(path, err) from None
 
 
+def write_atomic(path: str, data: bytes) -> None:
+    """Write ``data`` beside ``path`` and rename it there, so that a kill or a full
+    disk leaves the old file or the new one; ``WriteError`` naming ``path``."""
+    with writing(path):
+        with open(path + ".tmp", "wb") as f:
+            f.write(data)
+        os.replace(path + ".tmp", path)
+
+
 class MetricsError(ValueError):
     """A ``metrics.csv`` that a resumed run cannot continue (missing, or a row cut)."""
 

@@ -208,7 +208,7 @@ def _finish(
         )
     if jax.process_index() != 0:
         return
-    _write_bytes(os.path.join(out, "params.msgpack"), params_bytes)
+    logger.write_atomic(os.path.join(out, "params.msgpack"), params_bytes)
     with logger.writing(os.path.join(out, "curves.png")):
         plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"{config.algo} on {config.env}")
     _write_json(os.path.join(out, "summary.json"), summary)
@@ -252,15 +252,7 @@ def clear_run(out: str) -> None:
 
 
 def _write_json(path: str, value: Any) -> None:
-    with logger.writing(path), open(path + ".tmp", "w") as f:
-        json.dump(value, f, indent=2)
-    os.replace(path + ".tmp", path)
-
-
-def _write_bytes(path: str, data: bytes) -> None:
-    with logger.writing(path), open(path + ".tmp", "wb") as f:
-        f.write(data)
-    os.replace(path + ".tmp", path)
+    logger.write_atomic(path, json.dumps(value, indent=2).encode())
 
 
 # -- the command line ---------------------------------------------------------------
