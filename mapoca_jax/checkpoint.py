@@ -99,13 +99,14 @@ class Checkpointer:
     def path(self, step: int) -> str:
         return os.path.join(self.directory, str(step))
 
-    def save(self, state: Any, config: Any) -> str:
+    def save(self, state: Any, config: Any, step: int | None = None) -> str:
         """Write ``state`` (a ``RunnerState``, or ``storable(RunnerState)`` on the
-        host) at update ``state.update``; returns its folder."""
+        host) at update ``step`` (default ``state.update``; a sweep's stacked state
+        holds one per member); returns its folder."""
         ocp = _ocp()
         if jax.dtypes.issubdtype(state.key.dtype, jax.dtypes.prng_key):
             state = storable(state)
-        step = int(state.update)
+        step = int(state.update) if step is None else step
         meta = {
             "format": FORMAT,
             "update": step,

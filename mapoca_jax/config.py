@@ -338,6 +338,6 @@ def load_config(run_dir: str) -> TrainConfig:
             raw = json.load(f)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
         raise ValueError(f"cannot read the run's config {path}: {err}") from None
-    if os.path.exists(os.path.join(run_dir, "sweep.csv")):
-        raise ValueError(f"{run_dir} is a sweep folder (sweep.csv), not a run folder")
+    if os.path.exists(os.path.join(run_dir, "sweep.csv")) or (isinstance(raw, dict) and "grid" in raw):
+        raise ValueError(f"{run_dir} is a sweep folder, not a run folder (resume it with mapoca_jax.sweep)")
     return config_from_dict(raw, path)

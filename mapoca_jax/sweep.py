@@ -16,7 +16,9 @@ another)::
 and writes into the sweep folder ``config.json`` (base config and grid),
 ``sweep.csv`` (one row per config, seed and update), ``summary.csv`` (final
 return and success per config: mean and 95% interval over seeds, best first)
-and ``curves.png``.
+and ``curves.png``. Every group of members checkpoints like a run
+(``GroupStore``), so a stopped sweep continues with
+``python -m mapoca_jax.sweep --resume SWEEP``.
 """
 
 from __future__ import annotations
@@ -38,8 +40,17 @@ import jax
 import jax.numpy as jnp
 from jax.sharding import NamedSharding, PartitionSpec
 
-from mapoca_jax import cli, distributed, logger, loop, plot
-from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT, HParams, TrainConfig, check_seed, preset_fields
+from mapoca_jax import checkpoint, cli, distributed, logger, loop, plot
+from mapoca_jax.config import (
+    HPARAM_NAMES,
+    HPARAM_SHORT,
+    HParams,
+    TrainConfig,
+    check_seed,
+    config_from_dict,
+    preset_fields,
+)
+from mapoca_jax.lock import RunLock
 from mapoca_jax.stats import clip_rate, t_interval, tail_mean
 from mapoca_jax.train import build_parser
 from mapoca_jax.trainer import make_trainer
@@ -103,6 +114,8 @@ def train_grid(
     log_every: int | None = None,
     on_chunk: Callable[[int, int], None] | None = None,
     batch: int | None = None,
+    folder: str | None = None,
+    on_start: Callable[[int, int], None] | None = None,
 ) -> tuple[list[list[dict[str, float]]], dict[str, float]]:
     """Train ``len(hparams) * len(seeds)`` runs of ``config`` in one vmapped program.
 
@@ -134,6 +147,15 @@ def train_grid(
     holds ``compile_seconds``, ``train_seconds`` and ``groups``.
     ``on_chunk(updates_done, num_updates)`` is called after every fetched chunk
     (for progress bars); with several groups both count over all groups.
+
+    With ``folder`` (a sweep folder), every group is resumable (``GroupStore``):
+    its stacked learner state is checkpointed every ``config.checkpoint_every``
+    updates under ``folder/checkpoints/ALGO-gG``, with its rows so far in
+    ``folder/progress/ALGO-gG.json``; a finished group is read back instead of
+    trained, a started one continues from its latest checkpoint (on CPU bitwise
+    as if it had not stopped), and Ctrl-C or SIGTERM saves the group and raises
+    ``loop.RunStopped``. ``on_start(updates_done, num_updates)`` is called once,
+    before anything is trained, with the updates already done.
     """
     single = _checked_grid(config, hparams, seeds, batch)
     devices = distributed.device_count(config.devices)
@@ -146,10 +168,17 @@ def train_grid(
     total_updates = len(groups) * config.num_updates
 
     init, vmapped_update = _vmapped(trainer, config.devices)
+    stores = [GroupStore(folder, config.algo, g, single) if folder else None for g in range(len(groups))]
+    already = [store.updates_done() if store else 0 for store in stores]
+    if on_start is not None:
+        on_start(sum(already), total_updates)
     update = None
     compile_seconds = train_seconds = 0.0
     rows: list[list[dict[str, float]]] = []
-    for g, group in enumerate(groups):
+    for g, (group, store) in enumerate(zip(groups, stores, strict=True)):
+        if store is not None and (finished := store.finished()) is not None:
+            rows += finished
+            continue
         padded = group + [group[-1]] * (width - len(group))
         hp = stack([h for h, _ in padded])
         keys = jnp.stack([jax.random.PRNGKey(s) for _, s in padded])
@@ -159,20 +188,21 @@ def train_grid(
             distributed.check_fits(update, f"a group of {width} members")
             compile_seconds = time.perf_counter() - t0
             t0 = time.perf_counter()
-        rs = init(keys, hp)
-
-        group_rows: list[list[dict[str, float]]] = [[] for _ in padded]
-        diverged_at: list[int | None] = [None] * len(padded)  # the first non-finite update
+        if store is not None and already[g]:
+            rs, group_rows, diverged_at = store.restore(jax.eval_shape(init, keys, hp), len(group))
+        else:
+            rs = init(keys, hp)
+            group_rows = [[] for _ in group]
+            diverged_at = [None] * len(group)  # the first non-finite update
 
         def collect(
             chunk: loop.Chunk,
             g: int = g,
             group_rows: list = group_rows,
             diverged_at: list = diverged_at,
-            n: int = len(group),
         ) -> None:
             steps_per_second = chunk.n * config.batch_size / chunk.seconds
-            for m in range(n):
+            for m in range(len(group_rows)):
                 member_raw = {k: v[m] for k, v in chunk.raw.items()}  # [n updates]
                 if diverged_at[m] is None and (bad := loop.first_non_finite(member_raw)) is not None:
                     diverged_at[m] = chunk.done + bad[0]
@@ -187,23 +217,41 @@ def train_grid(
             if on_chunk is not None:
                 on_chunk(g * config.num_updates + chunk.done + chunk.n, total_updates)
 
-        rs, _ = loop.run_updates(
-            update,
-            rs,
-            hp,
-            num_updates=config.num_updates,
-            log_every=log_every,
-            on_chunk=collect,
-            stack_axis=1,
-        )
-        jax.block_until_ready(rs)
+        def save(state: Any, done: int, store=store, group_rows=group_rows, diverged_at=diverged_at) -> None:
+            store.save(jax.device_get(checkpoint.storable(state)), done, group_rows, diverged_at)
+
+        try:
+            rs, _ = loop.run_updates(
+                update,
+                rs,
+                hp,
+                num_updates=config.num_updates,
+                log_every=log_every,
+                on_chunk=collect,
+                done=already[g],
+                stack_axis=1,
+                wall_offset=group_rows[0][-1]["wall_time"] if group_rows[0] else 0.0,
+                interruptible=store is not None,
+                save=save if store is not None else None,
+                checkpoint_every=config.checkpoint_every,
+                checkpoint_path=store.checkpoints.path if store is not None else str,
+                resume_command=f"python -m mapoca_jax.sweep --resume {folder}",
+            )
+            jax.block_until_ready(rs)
+        finally:
+            if store is not None:
+                store.close()
         train_seconds += time.perf_counter() - t0
         finite = jax.device_get(jax.vmap(loop.all_finite)(rs.params))
+        marked = []
         for m in range(len(group)):
             at = diverged_at[m]
             if at is None and not finite[m]:  # only the last update's parameters are non-finite
                 at = config.num_updates - 1
-            rows.append(mark_diverged(group_rows[m], len(group_rows[m]) if at is None else at))
+            marked.append(mark_diverged(group_rows[m], len(group_rows[m]) if at is None else at))
+        if store is not None:
+            store.finish(marked)
+        rows += marked
     timing = {"compile_seconds": compile_seconds, "train_seconds": train_seconds, "groups": len(groups)}
     return rows, timing
 
@@ -219,6 +267,79 @@ def mark_diverged(rows: list[dict[str, float]], at: int) -> list[dict[str, float
         else {**{k: (v if k in keep else math.nan) for k, v in r.items()}, "diverged": 1.0}
         for i, r in enumerate(rows)
     ]
+
+
+class GroupStore:
+    """The progress of one group of one algorithm of a sweep folder ``folder``:
+    ``checkpoints/ALGO-gG/<update>`` (the stacked learner state, as a run's
+    checkpoints) and ``progress/ALGO-gG.json`` (every member's rows so far, the
+    first non-finite update of each, and whether the group has finished; JSON
+    keeps every float exactly). The rows are written before the checkpoint, so a
+    kill between the two leaves rows beyond the latest checkpoint, which a
+    resume cuts back."""
+
+    def __init__(self, folder: str, algo: str, group: int, config: TrainConfig):
+        name = f"{algo}-g{group}"
+        self.config = config
+        self.path = os.path.join(folder, "progress", f"{name}.json")
+        self.checkpoints = checkpoint.Checkpointer(
+            os.path.join(folder, "checkpoints", name), keep=config.keep_checkpoints
+        )
+
+    def _read(self) -> dict[str, Any] | None:
+        try:
+            with open(self.path) as f:
+                saved = json.load(f)
+        except FileNotFoundError:
+            return None
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+            raise checkpoint.CheckpointError(f"cannot read the sweep's progress {self.path}: {err}") from None
+        if not isinstance(saved, dict) or not isinstance(saved.get("rows"), list):
+            raise checkpoint.CheckpointError(f"{self.path} is not a sweep's progress file")
+        return saved
+
+    def finished(self) -> list[list[dict[str, float]]] | None:
+        """Every member's rows if the group has finished, else None."""
+        saved = self._read()
+        return saved["rows"] if saved is not None and saved.get("finished") is True else None
+
+    def updates_done(self) -> int:
+        """The updates the group has behind it: all, or its latest checkpoint's."""
+        if self.finished() is not None:
+            return self.config.num_updates
+        steps = self.checkpoints.steps()
+        return steps[-1] if steps else 0
+
+    def save(
+        self, host_state: Any, done: int, rows: list[list[dict[str, float]]], diverged_at: list[int | None]
+    ) -> None:
+        payload = {"finished": False, "update": done, "diverged_at": diverged_at, "rows": rows}
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        logger.write_atomic(self.path, json.dumps(payload).encode())
+        self.checkpoints.save(host_state, self.config, step=done)
+
+    def restore(
+        self, template: Any, members: int
+    ) -> tuple[Any, list[list[dict[str, float]]], list[int | None]]:
+        """(stacked state, rows, first non-finite updates) at the latest checkpoint."""
+        state, meta = self.checkpoints.restore(template, self.config)
+        done = int(meta["update"])
+        saved = self._read()
+        rows = saved["rows"] if saved is not None else []
+        if len(rows) != members or any(len(r) < done for r in rows):
+            raise checkpoint.CheckpointError(
+                f"{self.path} holds fewer rows than the checkpoint {self.checkpoints.path(done)}"
+            )
+        diverged_at = [at if isinstance(at, int) and at < done else None for at in saved["diverged_at"]]
+        return state, [r[:done] for r in rows], diverged_at
+
+    def finish(self, rows: list[list[dict[str, float]]]) -> None:
+        payload = {"finished": True, "update": self.config.num_updates, "rows": rows}
+        os.makedirs(os.path.dirname(self.path), exist_ok=True)
+        logger.write_atomic(self.path, json.dumps(payload).encode())
+
+    def close(self) -> None:
+        self.checkpoints.close()
 
 
 # -- summaries on the host ----------------------------------------------------------
@@ -241,7 +362,8 @@ def hparam_flags(name: str) -> tuple[str, ...]:
     return (*short, cli.flag(name))
 
 
-_SWEEP_FLAGS = {"help", "env_kw", "quiet", "out", "compile_cache", "seeds", "batch"}  # besides TrainConfig's
+# Besides TrainConfig's fields:
+_SWEEP_FLAGS = {"help", "env_kw", "quiet", "out", "compile_cache", "seeds", "batch", "resume"}
 
 
 def build_sweep_parser() -> argparse.ArgumentParser:
@@ -285,6 +407,12 @@ def build_sweep_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--out", default=argparse.SUPPRESS, help="sweep folder (default: runs/sweep-ENV-TIME)"
     )
+    parser.add_argument(
+        "--resume",
+        metavar="SWEEP",
+        default=None,
+        help="continue the stopped sweep in folder SWEEP from its checkpoints, with its config.json",
+    )
     return parser
 
 
@@ -325,14 +453,54 @@ def sweep_configs(
         base = cli.config_from_args(
             argparse.Namespace(**{**vars(args), **first, "algo": algo}), {*given, *HPARAM_NAMES}
         )
-        for member in grid_members(grid):
-            dataclasses.replace(base, **member, devices=1).validate()
-        if distributed.device_count(base.devices) > jax.device_count():
-            raise ValueError(
-                f"devices: {distributed.device_count(base.devices)} asked for, {jax.device_count()} available"
-            )
+        _check_members(base, grid)
         bases.append(base)
     return bases, grid, [args.seed + s for s in range(args.seeds)]
+
+
+def _check_members(base: TrainConfig, grid: dict[str, Sequence[float]]) -> None:
+    """``ValueError`` unless every member of ``grid`` on ``base`` is a valid run."""
+    for member in grid_members(grid):
+        dataclasses.replace(base, **member, devices=1).validate()
+    if distributed.device_count(base.devices) > jax.device_count():
+        raise ValueError(
+            f"devices: {distributed.device_count(base.devices)} asked for, {jax.device_count()} available"
+        )
+
+
+def load_sweep(folder: str) -> tuple[list[TrainConfig], dict[str, list[float]], list[int], int]:
+    """(base configs, grid, seeds, batch) of the sweep folder ``folder`` from its
+    ``config.json``, read as untrusted input; ``ValueError`` if unusable."""
+    path = os.path.join(folder, "config.json")
+    if not os.path.isdir(folder):
+        raise ValueError(f"--resume: no sweep folder {folder}")
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        raise ValueError(f"cannot read the sweep's config {path}: {err}") from None
+    keys = {"base", "algos", "grid", "swept", "seeds", "batch", "configs_per_algo"}
+    if not isinstance(saved, dict) or set(saved) != keys:
+        raise ValueError(f"{path} is not a sweep's config (a run folder is resumed by mapoca_jax.train)")
+    grid, seeds, batch, algos = saved["grid"], saved["seeds"], saved["batch"], saved["algos"]
+    numbers = lambda v: isinstance(v, list) and v and all(isinstance(x, int | float) for x in v)
+    if not isinstance(grid, dict) or set(grid) != set(HPARAM_NAMES) or not all(map(numbers, grid.values())):
+        raise ValueError(f"{path}: 'grid' must give a list of numbers for each of {', '.join(HPARAM_NAMES)}")
+    if not isinstance(seeds, list) or not seeds or not all(type(x) is int for x in seeds):
+        raise ValueError(f"{path}: 'seeds' must be a list of integers")
+    if type(batch) is not int or batch < 0:
+        raise ValueError(f"{path}: 'batch' must be an integer >= 0")
+    if not isinstance(algos, list) or not algos or not all(isinstance(a, str) for a in algos):
+        raise ValueError(f"{path}: 'algos' must be a list of algorithm names")
+    if not isinstance(saved["base"], dict):
+        raise ValueError(f"{path}: 'base' must be a config")
+    for seed in seeds:
+        check_seed(seed)
+    grid = {name: [float(x) for x in grid[name]] for name in HPARAM_NAMES}
+    bases = [config_from_dict({**saved["base"], "algo": algo}, path) for algo in algos]
+    for base in bases:
+        _check_members(base, grid)
+    return bases, grid, seeds, batch
 
 
 def _write_csv(path: str, rows: Sequence[dict[str, Any]]) -> None:
@@ -411,9 +579,13 @@ def run_sweep(
     *,
     batch: int = 0,
     quiet: bool = False,
+    resume: bool = False,
 ) -> list[dict[str, Any]]:
     """Train the grid x seeds for every base config (one algorithm each) and write
-    the sweep folder; returns the summary table."""
+    the sweep folder; returns the summary table. Every group is resumable
+    (``train_grid``'s ``folder``); with ``resume`` the folder's ``config.json`` is
+    kept as it is (it is what ``bases``, ``grid`` and ``seeds`` were read from).
+    ``loop.RunStopped`` after Ctrl-C or SIGTERM, with every group saved."""
     from tqdm import tqdm
 
     members = grid_members(grid)
@@ -429,8 +601,8 @@ def run_sweep(
         "configs_per_algo": len(members),
     }
     description["base"].pop("algo")
-    with open(os.path.join(out, "config.json"), "w") as f:
-        json.dump(description, f, indent=2)
+    if not resume:
+        logger.write_atomic(os.path.join(out, "config.json"), json.dumps(description, indent=2).encode())
 
     csv_rows: list[dict[str, Any]] = []
     member_rows: dict[tuple[str, int], list[list[dict[str, float]]]] = {}
@@ -439,19 +611,22 @@ def run_sweep(
     c0 = 0
     for base in bases:
         hps = [hparams_of(base, **m) for m in members]
-        bar = tqdm(
-            total=None,
-            unit="update",
-            disable=quiet,
-            desc=f"{base.algo}: {len(members)} configs x {len(seeds)} seeds",
-        )
+        bars = []
 
-        def progress(done: int, total: int, bar=bar) -> None:
-            bar.total = total
-            bar.update(done - bar.n)
+        def start(done: int, total: int, base=base, bars=bars) -> None:
+            desc = f"{base.algo}: {len(members)} configs x {len(seeds)} seeds"
+            bars.append(tqdm(total=total, initial=done, unit="update", disable=quiet, desc=desc))
 
-        rows, timing = train_grid(base, hps, seeds, on_chunk=progress, batch=batch or None)
-        bar.close()
+        def progress(done: int, total: int, bars=bars) -> None:
+            bars[0].update(done - bars[0].n)
+
+        try:
+            rows, timing = train_grid(
+                base, hps, seeds, on_chunk=progress, batch=batch or None, folder=out, on_start=start
+            )
+        finally:
+            for bar in bars:
+                bar.close()
         timings[base.algo] = timing
         for m, member in enumerate(rows):
             c, s = divmod(m, len(seeds))
@@ -472,8 +647,7 @@ def run_sweep(
 
     table = summarize_sweep(member_rows, values, swept)
     _write_csv(os.path.join(out, "summary.csv"), table)
-    with open(os.path.join(out, "timing.json"), "w") as f:
-        json.dump(timings, f, indent=2)
+    logger.write_atomic(os.path.join(out, "timing.json"), json.dumps(timings, indent=2).encode())
     plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"sweep on {bases[0].env}")
     if not quiet:
         print(format_table(table))
@@ -484,20 +658,39 @@ def run_sweep(
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_sweep_parser()
     args = parser.parse_args(argv)
+    given = cli.explicit_flags(parser, argv)
     try:
-        bases, grid, seeds = sweep_configs(args, cli.explicit_flags(parser, argv))
-    except ValueError as err:
-        parser.fail(err)
-    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = getattr(args, "out", None) or os.path.join("runs", f"sweep-{bases[0].env}-{stamp}")
-    if os.path.exists(out) and not (os.path.isdir(out) and not os.listdir(out)):
-        parser.fail(f"{out} already exists and is not empty; choose another --out")
-    try:
-        cli.check_output_folder("--out", out)
-    except ValueError as err:
+        if args.resume is not None:
+            extra = given - {"resume", "quiet", "compile_cache"}
+            if extra:
+                flags = ", ".join(sorted(cli.flag(k) for k in extra))
+                raise ValueError(f"--resume takes the sweep's settings from its config.json; drop {flags}")
+            out = args.resume
+            bases, grid, seeds, batch = load_sweep(out)
+            cli.check_output_folder("--resume", out)
+        else:
+            bases, grid, seeds = sweep_configs(args, given)
+            batch = args.batch
+            stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+            out = getattr(args, "out", None) or os.path.join("runs", f"sweep-{bases[0].env}-{stamp}")
+            if os.path.exists(out) and not (os.path.isdir(out) and not os.listdir(out)):
+                raise ValueError(f"{out} already exists and is not empty; choose another --out")
+            cli.check_output_folder("--out", out)
+        lock = RunLock(out)
+        lock.acquire()
+    except ValueError as err:  # LockError too
         parser.fail(err)
     cli.enable_compile_cache(getattr(args, "compile_cache", None))  # as in a single run
-    run_sweep(bases, grid, seeds, out, batch=args.batch, quiet=args.quiet)
+    try:
+        run_sweep(bases, grid, seeds, out, batch=batch, quiet=args.quiet, resume=args.resume is not None)
+    except (checkpoint.CheckpointError, logger.WriteError, distributed.DoesNotFit) as err:
+        parser.fail(err)
+    except OSError as err:  # a write outside the sweep's own files (a full disk, a quota)
+        parser.fail(f"cannot write {err.filename or out}: {err.strerror or err}")
+    except loop.RunStopped as err:
+        parser.exit(err.code, f"{parser.prog}: {err}\n")
+    finally:
+        lock.release()
     return 0
 
 

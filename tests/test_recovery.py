@@ -127,7 +127,7 @@ def test_a_sweep_folder_is_not_a_run_to_resume_or_evaluate(tmp_path, capsys):
     argv = flags(TINY_GRID) + ["--algo", "ippo", "--seeds", "1", "--out", str(out), "--quiet"]
     assert sweep.main(argv) == 0
     before = sorted(os.listdir(out))
-    _fails_with(capsys, ["--resume", str(out)], "is a sweep folder (sweep.csv), not a run folder")
+    _fails_with(capsys, ["--resume", str(out)], "is a sweep folder, not a run folder")
     with pytest.raises(SystemExit) as exc:
         evaluate.main([str(out)])
     assert exc.value.code == 2 and "is a sweep folder" in capsys.readouterr().err

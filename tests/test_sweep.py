@@ -4,17 +4,20 @@ import csv
 import json
 import math
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import jax
 import numpy as np
 import pytest
 from conftest import TINY_GRID
+from training_processes import flags, train_process
 
-from mapoca_jax import sweep
+from mapoca_jax import checkpoint, sweep
 from mapoca_jax.config import TrainConfig
-from mapoca_jax.logger import summarize
+from mapoca_jax.logger import TIMING_KEYS, summarize
 from mapoca_jax.stats import t_interval
 from mapoca_jax.sweep import hparams_of, main, train_grid
 from mapoca_jax.trainer import make_train
@@ -230,7 +233,8 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
         (["--seed", "4294967295", "--seeds", "2"], "(the last seed) must be in [0, 2**32)"),
         (["--num-envs", "6", "--num-steps", "5", "--num-minibatches", "4"], "does not divide"),
         (["--env-kw", "size=2"], "size must be >= 5"),
-        (["--resume", "runs/x"], "--resume is not available in a sweep"),
+        (["--resume", "runs/x"], "--resume takes the sweep's settings from its config.json; drop --out"),
+        (["--overwrite"], "--overwrite is not available in a sweep"),
         (["--devices", "2"], "2 asked for, 1 available"),
     ],
 )
@@ -268,3 +272,103 @@ def test_the_summary_interval_of_a_success_rate_stays_in_0_1():
     assert t_interval([0.0, 0.0, 0.3])[1] < 0  # the unclipped interval would leave [0, 1]
     assert row["success_low"] == 0.0 and 0.1 < row["success_high"] <= 1.0
     assert row["return_low"] < 0  # a return is not a rate: not clipped
+
+
+# Two groups of one member (--batch 1) of 16 updates of 512 env steps, a checkpoint
+# every 4 (each costs orbax some 0.5 s here): long enough to be killed mid-way, twice.
+RESUMABLE = [
+    "--env=dungeon_escape",
+    "--algo=ippo",
+    "--lr",
+    "1e-3",
+    "3e-4",
+    "--seeds=1",
+    "--batch=1",
+    "--prng-impl=threefry2x32",
+    *flags(dict(total_steps=16 * 512, num_envs=16, num_steps=32, num_minibatches=2, hidden=16)),
+    *flags(dict(layers=1, num_epochs=1, log_every=1, checkpoint_every=4)),
+]
+
+
+def _learning_rows(folder) -> list[dict[str, str]]:
+    return [{k: v for k, v in r.items() if k not in TIMING_KEYS} for r in read_csv(folder / "sweep.csv")]
+
+
+def _wait_for_progress(proc, folder, at_least: int, timeout: float = 240) -> int:
+    """The updates the sweep in ``folder`` has checkpointed, over both groups, once
+    they are at least ``at_least``."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        done = 0
+        for g in (0, 1):
+            ckpt = checkpoint.Checkpointer(str(folder / "checkpoints" / f"ippo-g{g}"))
+            done += (ckpt.steps() or [0])[-1]
+        if done >= at_least:
+            return done
+        assert proc.poll() is None, f"sweep ended early: {proc.communicate()[1][-2000:]}"
+        time.sleep(0.02)
+    raise AssertionError("no checkpoint appeared")
+
+
+def test_a_sweep_resumes_after_sigkill_and_ctrl_c_bitwise(tmp_path, capsys):
+    cache = str(tmp_path / "xla")
+    whole, broken = tmp_path / "whole", tmp_path / "broken"
+    assert main([*RESUMABLE, "--quiet", "--compile-cache", cache, "--out", str(whole)]) == 0
+    capsys.readouterr()
+
+    # 1. SIGKILL: the sweep keeps what it checkpointed, and has no sweep.csv yet.
+    proc = train_process([*RESUMABLE, "--out", str(broken)], cache, module="mapoca_jax.sweep")
+    killed_at = _wait_for_progress(proc, broken, at_least=4)
+    proc.send_signal(signal.SIGKILL)
+    assert proc.wait(timeout=60) == -signal.SIGKILL
+    assert killed_at < 32 and not (broken / "sweep.csv").exists()
+
+    # 2. Resume, then Ctrl-C: every group is saved and the exit status is 130.
+    proc = train_process(["--resume", str(broken)], cache, module="mapoca_jax.sweep")
+    _wait_for_progress(proc, broken, at_least=killed_at + 4)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err[-2000:]
+    assert "interrupted (SIGINT) at update" in err and f"mapoca_jax.sweep --resume {broken}" in err
+    assert not (broken / "sweep.csv").exists() and not (broken / ".lock").exists()
+
+    # 3. Resume to the end: the same sweep as the one never stopped.
+    assert main(["--resume", str(broken), "--quiet"]) == 0
+    assert _learning_rows(broken) == _learning_rows(whole)
+    assert len(_learning_rows(whole)) == 2 * 16
+    assert (broken / "summary.csv").read_text() == (whole / "summary.csv").read_text()
+    assert json.loads((broken / "config.json").read_text()) == json.loads((whole / "config.json").read_text())
+
+    # A finished sweep resumes to itself without training.
+    before = (broken / "sweep.csv").read_text()
+    assert main(["--resume", str(broken), "--quiet"]) == 0
+    assert (broken / "sweep.csv").read_text() == before
+    capsys.readouterr()
+
+    # What resume cannot continue: one line, exit 2.
+    def fails_with(argv, message):
+        with pytest.raises(SystemExit) as exc:
+            main(argv)
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and message in err, err
+        assert err.count("\n") == 1 and "Traceback" not in err
+
+    fails_with(["--resume", str(tmp_path / "nope")], "no sweep folder")
+    fails_with(["--resume", str(broken), "--seeds", "4"], "drop --seeds")
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"env": "dungeon_escape"}))
+    fails_with(["--resume", str(run)], "is not a sweep's config")
+    saved = json.loads((broken / "config.json").read_text())
+    for changed, message in (
+        ({**saved, "seeds": [0, -1]}, "seed must be in [0, 2**32)"),
+        ({**saved, "grid": {**saved["grid"], "gamma": [2.0]}}, "gamma must be in"),
+        ({**saved, "base": {**saved["base"], "hidden": "big"}}, "hidden"),
+    ):
+        (broken / "config.json").write_text(json.dumps(changed))
+        fails_with(["--resume", str(broken)], message)
+    (broken / "config.json").write_text("{")
+    fails_with(["--resume", str(broken)], "cannot read the sweep's config")
+    (broken / "config.json").write_text(json.dumps(saved))
+    (broken / "progress" / "ippo-g1.json").write_text("[1, 2")
+    fails_with(["--resume", str(broken)], "cannot read the sweep's progress")
