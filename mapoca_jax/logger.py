@@ -14,9 +14,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import math
 import os
+import secrets
 import socket
+import string
 import struct
 import time
 from collections.abc import Sequence
@@ -233,10 +236,62 @@ def _tensorboard(out: str, purge_step: int | None) -> EventFile | None:
     return EventFile(out, purge_step)
 
 
+WANDB_FILE = "wandb.json"  # the W&B run's id, so that a resumed run continues it
+
+
+def require_wandb() -> None:
+    """``ValueError`` with the install line when the ``wandb`` package is missing."""
+    try:
+        import wandb  # noqa: F401
+    except ImportError:
+        raise ValueError(
+            "--wandb needs the wandb package: pip install 'mapoca-jax[wandb]' (or pip install wandb)"
+        ) from None
+
+
+def start_wandb(out: str, project: str, config: dict[str, Any], mode: str | None, quiet: bool) -> Any:
+    """The Weights & Biases run of run folder ``out`` in ``project``, with the run's
+    config; a resumed run continues the W&B run whose id ``out/wandb.json`` holds.
+    Its files go to ``out/wandb/``; ``mode`` "offline" needs no network (sync later
+    with ``wandb sync``), None leaves it to wandb (``WANDB_MODE``, else online)."""
+    import wandb
+
+    path = os.path.join(out, WANDB_FILE)
+    try:
+        with open(path) as f:
+            run_id = json.load(f)["id"]
+    except (OSError, ValueError, KeyError, TypeError):
+        run_id = None
+    if not (isinstance(run_id, str) and run_id.isalnum()):  # W&B's ids: 8 of [a-z0-9]
+        run_id = "".join(secrets.choice(string.ascii_lowercase + string.digits) for _ in range(8))
+    write_atomic(path, json.dumps({"id": run_id, "project": project}).encode())
+    os.makedirs(os.path.join(out, "wandb"), exist_ok=True)
+    settings = wandb.Settings(silent=True, console="off") if quiet else None
+    return wandb.init(
+        project=project,
+        id=run_id,
+        resume="allow",
+        name=os.path.basename(os.path.abspath(out)),
+        dir=out,
+        config=config,
+        mode=mode,
+        settings=settings,
+    )
+
+
+def scalars(row: dict[str, float]) -> dict[str, float]:
+    """A row's finite scalars under TensorBoard's tags (``episode/...``, ``train/...``)."""
+    return {
+        f"{'episode' if key in EPISODE_KEYS else 'train'}/{key}": row[key]
+        for key in tensorboard_keys(row)
+        if math.isfinite(row[key])
+    }
+
+
 class RunLog:
     """The files and the progress bar of one run in folder ``out``: appends rows to
-    ``metrics.csv`` and TensorBoard (only where ``primary``) and shows progress
-    (unless ``quiet``).
+    ``metrics.csv``, TensorBoard and, if given, the ``wandb`` run (only where
+    ``primary``) and shows progress (unless ``quiet``).
 
     ``fields`` / ``rows`` are what a resumed run keeps (``read_rows``):
     ``metrics.csv`` is first cut back to them (the updates after the checkpoint
@@ -253,6 +308,7 @@ class RunLog:
         primary: bool,
         quiet: bool,
         description: str,
+        wandb: Any = None,
     ):
         from tqdm import tqdm
 
@@ -267,6 +323,7 @@ class RunLog:
         self.rows = rows
         purge = int(rows[-1]["env_steps"]) + 1 if rows else None
         self.tb = _tensorboard(out, purge_step=purge) if primary else None
+        self.wandb = wandb if primary else None
         # ``initial``: the steps done before a resume are not counted in the rate.
         done = int(rows[-1]["env_steps"]) if rows else 0
         self.bar = tqdm(total=total_steps, initial=done, unit="step", unit_scale=True, disable=quiet)
@@ -306,14 +363,15 @@ class RunLog:
                 self.writer.writerow({k: csv_value(k, v) for k, v in row.items()})
                 self.rows.append(row)
             self.file.flush()
+        if self.wandb is not None:  # a step logged before a resume is kept as it was
+            for row in new_rows:
+                self.wandb.log(scalars(row), step=int(row["env_steps"]))
         if self.tb is None:
             return
         with writing(self.tb.path):
             for row in new_rows:
-                for key in tensorboard_keys(row):
-                    if math.isfinite(row[key]):
-                        group = "episode" if key in EPISODE_KEYS else "train"
-                        self.tb.add_scalar(f"{group}/{key}", row[key], row["env_steps"])
+                for tag, value in scalars(row).items():
+                    self.tb.add_scalar(tag, value, row["env_steps"])
             self.tb.flush()
 
     def progress(self, steps: int) -> None:

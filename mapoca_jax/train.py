@@ -46,6 +46,7 @@ def run(
     resume: bool = False,
     overwrite: bool = False,
     lock: RunLock | None = None,
+    wandb: tuple[str, str | None] | None = None,
 ) -> list[dict[str, float]]:
     """Train with chunked host logging; write config, metrics, TensorBoard events,
     resumable checkpoints, curves, summary and the final parameters into ``out``;
@@ -64,11 +65,15 @@ def run(
 
     Process 0 holds the folder's lock (``mapoca_jax.lock``) from the moment the
     program has compiled (or from before, where ``lock`` is given already held)
-    to the end; ``LockError`` if another process holds it."""
+    to the end; ``LockError`` if another process holds it.
+
+    ``wandb=(project, mode)`` also logs the metrics rows and the config to a
+    Weights & Biases run (``logger.start_wandb``; ``mode`` "offline" needs no
+    network); a resumed run continues the same W&B run."""
     ckpt = checkpoint.Checkpointer(os.path.join(out, "checkpoints"), keep=config.keep_checkpoints)
     lock = lock or RunLock(out)
     try:
-        return _run(config, out, quiet, resume, overwrite, ckpt, lock)
+        return _run(config, out, quiet, resume, overwrite, ckpt, lock, wandb)
     finally:
         ckpt.close()  # orbax's threads would otherwise outlive the run
         lock.release()
@@ -110,6 +115,7 @@ def _run(
     overwrite: bool,
     ckpt: checkpoint.Checkpointer,
     lock: RunLock,
+    wandb: tuple[str, str | None] | None,
 ) -> list[dict[str, float]]:
     trainer = make_trainer(config)
     primary = jax.process_index() == 0
@@ -121,6 +127,9 @@ def _run(
             clear_run(out)
         os.makedirs(out, exist_ok=True)
         _write_json(os.path.join(out, "config.json"), checkpoint.config_dict(config))
+    tracker = None
+    if wandb is not None and primary:
+        tracker = logger.start_wandb(out, wandb[0], checkpoint.config_dict(config), wandb[1], quiet)
     log = logger.RunLog(
         out,
         config.num_updates * config.batch_size,
@@ -130,6 +139,7 @@ def _run(
         primary=primary,
         quiet=quiet,
         description=f"{config.algo} on {config.env} (compiled in {compile_time:.1f}s)",
+        wandb=tracker,
     )
 
     def on_chunk(chunk) -> None:
@@ -172,9 +182,16 @@ def _run(
             checkpoint_path=ckpt.path,
             resume_command=f"python -m mapoca_jax.train --resume {out}",
         )
+    except RunStopped as err:
+        if tracker is not None:
+            tracker.finish(exit_code=err.code)
+        raise
     finally:
         log.close()
-    _finish(config, out, rs, log.rows, compile_time, time.perf_counter() - start, quiet)
+    summary = _finish(config, out, rs, log.rows, compile_time, time.perf_counter() - start, quiet)
+    if tracker is not None:
+        tracker.summary.update(summary)
+        tracker.finish()
     return log.rows
 
 
@@ -186,9 +203,9 @@ def _finish(
     compile_time: float,
     train_time: float,
     quiet: bool,
-) -> None:
+) -> dict[str, Any]:
     """The end of a run: the final parameters, ``curves.png`` and ``summary.json``
-    (process 0 writes them) and the closing line."""
+    (process 0 writes them) and the closing line; returns the summary."""
     params = distributed.fetch(rs.params)
     params_bytes = serialization.to_bytes(params)
     summary = {
@@ -207,7 +224,7 @@ def _finish(
             f"process {jax.process_index()}: final parameters sha256 {summary['params_sha256']}", flush=True
         )
     if jax.process_index() != 0:
-        return
+        return summary
     logger.write_atomic(os.path.join(out, "params.msgpack"), params_bytes)
     with logger.writing(os.path.join(out, "curves.png")):
         plot.plot_runs([out], os.path.join(out, "curves.png"), title=f"{config.algo} on {config.env}")
@@ -219,10 +236,11 @@ def _finish(
             f"final return {summary['final_episode_return']:.3f}, "
             f"success {summary['final_success_rate']:.3f}; run folder {out}"
         )
+    return summary
 
 
 # What a run writes into its folder (``*.tmp`` are its writes in progress).
-RUN_FILES = ("config.json", "metrics.csv", "curves.png", "summary.json", "params.msgpack")
+RUN_FILES = ("config.json", "metrics.csv", "curves.png", "summary.json", "params.msgpack", logger.WANDB_FILE)
 
 
 def holds_run(out: str) -> bool:
@@ -234,12 +252,12 @@ def holds_run(out: str) -> bool:
 
 def _is_run_file(name: str) -> bool:
     base = name.removesuffix(".tmp")
-    return base in RUN_FILES or base == "checkpoints" or base.startswith("events.out.tfevents")
+    return base in RUN_FILES or base in ("checkpoints", "wandb") or base.startswith("events.out.tfevents")
 
 
 def clear_run(out: str) -> None:
     """Remove a run's files from ``out`` (``RUN_FILES``, checkpoints, TensorBoard
-    events), leaving anything else in the folder."""
+    events, W&B's folder), leaving anything else in the folder."""
     if not os.path.isdir(out):
         return
     for name in os.listdir(out):
@@ -284,6 +302,20 @@ def build_parser() -> argparse.ArgumentParser:
         "has compiled); with --resume, train the folder's config again from update 0",
     )
     cli.add_compile_cache_flag(parser)
+    parser.add_argument(
+        "--wandb",
+        metavar="PROJECT",
+        default=None,
+        help="also log the metrics and the config to Weights & Biases project PROJECT "
+        "(pip install 'mapoca-jax[wandb]')",
+    )
+    parser.add_argument(
+        "--wandb-mode",
+        choices=("online", "offline"),
+        default=None,
+        help="offline: no network, sync later with `wandb sync RUN/wandb/offline-run-*` "
+        "(default: wandb's own, WANDB_MODE or online)",
+    )
     multi = parser.add_argument_group("several processes (jax.distributed)")
     multi.add_argument("--coordinator", metavar="HOST:PORT", help="address of process 0")
     multi.add_argument("--num-processes", type=int, help="processes in the run")
@@ -302,6 +334,10 @@ def _initialize_processes(args: argparse.Namespace) -> None:
         distributed.initialize(args.coordinator, args.num_processes, args.process_id)
 
 
+# Flags a resumed run takes besides ``checkpoint.MAY_CHANGE``: none changes what it computes.
+RESUME_FLAGS = ("resume", "quiet", "compile_cache", "overwrite", "wandb", "wandb_mode")
+
+
 def _resumed_config(args: argparse.Namespace, given: set[str]) -> tuple[TrainConfig, bool]:
     """The config of the run folder ``args.resume`` with the flags a resumed run may
     change (``checkpoint.MAY_CHANGE``), and whether the run starts again from update
@@ -311,7 +347,7 @@ def _resumed_config(args: argparse.Namespace, given: set[str]) -> tuple[TrainCon
     flag, and for a folder without checkpoint that holds more."""
     if not os.path.isdir(args.resume):
         raise ValueError(f"--resume: no run folder {args.resume}")
-    extra = given - {"resume", "quiet", "compile_cache", "overwrite", *checkpoint.MAY_CHANGE}
+    extra = given - {*RESUME_FLAGS, *checkpoint.MAY_CHANGE}
     if extra:
         flags = ", ".join(sorted(cli.flag(k) for k in extra))
         raise ValueError(f"--resume takes the run's config from its config.json; drop {flags}")
@@ -381,13 +417,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "or replace it with --overwrite"
                 )
         config.validate()
+        if args.wandb_mode is not None and args.wandb is None:
+            raise ValueError("--wandb-mode goes with --wandb PROJECT")
+        if args.wandb is not None:
+            logger.require_wandb()
         lock = RunLock(out)
         if os.path.isdir(out) and jax.process_index() == 0:  # a run there: refuse before compiling
             lock.acquire()
     except ValueError as err:  # LockError too
         parser.fail(err)
     try:
-        run(config, out, args.quiet, resume and not restart, args.overwrite or restart, lock)
+        wandb = (args.wandb, args.wandb_mode) if args.wandb is not None else None
+        run(config, out, args.quiet, resume and not restart, args.overwrite or restart, lock, wandb)
     except LockError as err:
         parser.fail(err)
     except (

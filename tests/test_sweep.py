@@ -235,6 +235,7 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
         (["--env-kw", "size=2"], "size must be >= 5"),
         (["--resume", "runs/x"], "--resume takes the sweep's settings from its config.json; drop --out"),
         (["--overwrite"], "--overwrite is not available in a sweep"),
+        (["--wandb", "proj"], "--wandb is not available in a sweep"),
         (["--devices", "2"], "2 asked for, 1 available"),
     ],
 )
