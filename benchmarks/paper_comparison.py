@@ -237,7 +237,7 @@ def _minutes(seconds: float) -> str:
 # task, as measured in the environments' docstrings (2048 episodes each).
 FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {
     "baton_pass": ("return 0.01", "return 18.41, the cap of 20 foods in every episode"),
-    "dungeon_escape_hard": ("success 0.006", "success 0.977"),
+    "dungeon_escape_hard": ("success 0.008", "success 0.982"),
     "push_block": ("return -0.23", "return 9.88"),
     "simple_spread": ("team return -27.1", "none written"),
 }

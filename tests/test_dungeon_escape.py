@@ -118,6 +118,23 @@ def test_hard_defaults():
     p = env.params
     assert (env.num_agents, env.num_dragons, p.size, env.obs_dim) == (5, 3, 9, 39)
     assert (p.dragon_speed_min, p.dragon_speed_max, p.max_steps, p.one_sacrifice) == (0.1, 0.1, 300, True)
+    assert p.chasers_far and not envs.make("dungeon_escape").params.chasers_far
+
+
+def test_hard_chasers_start_near_the_far_corners_and_the_rest_is_drawn_as_before():
+    """With ``chasers_far`` the chasers start at (size - 3, 1) and (size - 3, size - 2),
+    as the original's start at the far side of the room; the agents, the key dragon
+    and the speed come from the same draws as without it."""
+    far, near = envs.make("dungeon_escape_hard"), envs.make("dungeon_escape_hard", chasers_far=False)
+    keys = jax.random.split(jax.random.key(3), 500)
+    a = jax.jit(jax.vmap(lambda k: far.reset(k)[0]))(keys)
+    b = jax.jit(jax.vmap(lambda k: near.reset(k)[0]))(keys)
+    np.testing.assert_array_equal(
+        np.asarray(a.dragon_pos[:, 1:]), np.broadcast_to([[6, 1], [6, 7]], (500, 2, 2))
+    )
+    np.testing.assert_array_equal(np.asarray(a.dragon_pos[:, 0]), np.asarray(b.dragon_pos[:, 0]))
+    np.testing.assert_array_equal(np.asarray(a.agent_pos), np.asarray(b.agent_pos))
+    assert len({tuple(x) for x in np.asarray(b.dragon_pos[:, 1])}) > 10  # without it: anywhere in the middle
 
 
 def test_hard_dragons_move_a_tenth_of_the_steps():
@@ -182,7 +199,7 @@ def test_several_agents_on_the_key_dragon_at_once(one_sacrifice):
 
 
 def test_hard_scripted_policy_escapes():
-    """The full-state scripted policy wins at least 90% of the hard episodes (97.7%
+    """The full-state scripted policy wins at least 90% of the hard episodes (98.2%
     over 2048); every episode it plays kills the key dragon."""
     env = envs.make("dungeon_escape_hard")
     out = jax.jit(episode_outcomes, static_argnums=(0, 2, 3))(env, jax.random.key(1), 256, True)
@@ -193,7 +210,7 @@ def test_hard_scripted_policy_escapes():
 
 def test_hard_random_policy_sacrifices():
     """Uniformly random actions kill the key dragon in a fair share of the hard
-    episodes (28.7% over 2048; 10% is the floor), and seldom win (0.6%)."""
+    episodes (32.9% over 2048; 10% is the floor), and seldom win (0.8%)."""
     env = envs.make("dungeon_escape_hard")
     out = jax.jit(episode_outcomes, static_argnums=(0, 2, 3))(env, jax.random.key(1), 1024, False)
     assert float(np.mean(out["sacrificed"])) >= 0.2

@@ -49,7 +49,7 @@ def _wait_for_checkpoint(proc: subprocess.Popen, run_dir, at_least: int, timeout
 
 def test_resume_after_sigkill_and_ctrl_c_is_bitwise_identical_to_an_uninterrupted_run(tmp_path):
     cache = str(tmp_path / "xla")
-    args = flags({**RESUMABLE, "checkpoint_every": 3})
+    args = flags({**RESUMABLE, "checkpoint_every": 5})  # each checkpoint costs orbax ~0.5 s
     whole, broken = tmp_path / "whole", tmp_path / "broken"
 
     uninterrupted = train_process([*args, "--out", str(whole)], cache)
@@ -57,7 +57,7 @@ def test_resume_after_sigkill_and_ctrl_c_is_bitwise_identical_to_an_uninterrupte
 
     # 1. SIGKILL while it trains: no chance to clean up.
     proc = train_process([*args, "--out", str(broken)], cache)
-    _wait_for_checkpoint(proc, broken, at_least=3)
+    _wait_for_checkpoint(proc, broken, at_least=5)
     proc.send_signal(signal.SIGKILL)
     assert proc.wait(timeout=60) == -signal.SIGKILL  # it was killed, not finished
     killed_at = checkpoint.Checkpointer(str(broken / "checkpoints")).steps()[-1]
@@ -65,7 +65,7 @@ def test_resume_after_sigkill_and_ctrl_c_is_bitwise_identical_to_an_uninterrupte
 
     # 2. Resume, then Ctrl-C: it saves a checkpoint and exits with 130.
     proc = train_process(["--resume", str(broken)], cache)
-    _wait_for_checkpoint(proc, broken, at_least=killed_at + 3)
+    _wait_for_checkpoint(proc, broken, at_least=killed_at + 5)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err[-2000:]

@@ -10,7 +10,9 @@ Arena
     middle of the left wall ``(0, size // 2)``, the portal on the middle of the right
     wall ``(size - 1, size // 2)``. Agents spawn at random cells of the two
     left-most columns; the key-carrying dragon spawns at a random cell of the two
-    middle columns. Cells may hold several agents at once.
+    middle columns. Chasers (hard variant) start at ``(size - 3, 1)`` and
+    ``(size - 3, size - 2)`` in turn, near the far corners (``chasers_far``; else
+    they are drawn as the key dragon is). Cells may hold several agents at once.
 
 Rules, in the order applied within one step
     1. Every live agent moves one cell (no-op, up, down, left, right; clipped at the
@@ -39,10 +41,11 @@ Variants
     agents' speed, so that nearly every episode can be won), ``max_steps`` 50.
     ``dungeon_escape_hard``: the paper's hard version, 5 agents and 3 dragons of
     fixed speed 0.1; dragon 0 carries the key to the portal, dragons 1 and 2 chase
-    the nearest live agent; any dragon contact kills the agent, but one touch
-    only kills the key dragon (``one_sacrifice``); arena 9 x 9; ``max_steps``
-    300. The easy variant keeps the rule it has always had (every agent on the key
-    dragon's cell dies), so that its episodes are those of earlier versions.
+    the nearest live agent from the far corners (``chasers_far``); any dragon
+    contact kills the agent, but one touch only kills the key dragon
+    (``one_sacrifice``); arena 9 x 9; ``max_steps`` 300. The easy variant keeps
+    the rules it has always had (every agent on the key dragon's cell dies), so
+    that its episodes are those of earlier versions.
 
 Scaling of the hard variant
     In the original all three dragons walk at 3 units/s, while an agent's run is a
@@ -61,22 +64,35 @@ Scaling of the hard variant
     dragon in 3.0% of the episodes, which lasted 15 steps on average, and never
     won; the scripted policy below won 72%.
 
+Where the chasers start
+    In the original hard scene (``DungeonEscapeHardPlatform.prefab`` in
+    Unity-Technologies/paper-ml-agents) every dragon starts at a fixed place in a
+    room of about 25 x 25 units: the key dragon 4.6 units from the door's wall, the
+    chasers at (+-10, -6), 18.6 units from it and near the side walls, on the far
+    side of the room. ``chasers_far`` puts them at the same proportions of the grid.
+    With the chasers drawn in the key dragon's two columns instead (as this
+    variant first had them), they often stood next to the key dragon, and MA-POCA
+    with the trainer's defaults plateaued at a success rate of 0.77 over 3 seeds
+    and 2M steps: its agents walked into them, 1.2 deaths to a chaser per episode,
+    0.84 of them into one that had not moved. With ``chasers_far`` it passed 0.9
+    by 0.35M steps (seed 0; ``docs/paper_comparison`` has the figures).
+
 Reference figures (hard variant, defaults; :func:`episode_outcomes` over 2048
 episodes, ``jax.random.key(0)``)
-    uniformly random actions: success 0.6%, the key dragon killed in 28.7% of the
-    episodes, mean length 52.7 steps (at most 189);
+    uniformly random actions: success 0.8%, the key dragon killed in 32.9% of the
+    episodes, mean length 57.6 steps (at most 169);
     :meth:`DungeonEscape.scripted_actions` (full state; one agent rushes the key
     dragon, the nearest other one fetches the key, the holder walks to the door,
-    all on the cheapest paths around the chasers): success 97.7%, mean length
-    20.5 steps (at most 88); nearly all its failures are holders caught by a
+    all on the cheapest paths around the chasers): success 98.2%, mean length
+    16.1 steps (at most 61); nearly all its failures are holders caught by a
     chaser next to the key.
-    Both figures are the same with and without ``one_sacrifice`` (to the 0.1%
-    shown). Before ``one_sacrifice``, MA-POCA with the trainer's defaults
-    (``python -m mapoca_jax.train --env dungeon_escape_hard --total-steps 2000000
-    --seed 0``) plateaued at a success rate of 0.76 from 0.8M steps on; in 27.5%
-    of its episodes several agents reached the key dragon in the same step and all
-    died, which ended 6% of them in failure. ``docs/paper_comparison`` has the
-    figures under the current rules.
+    With the chasers drawn as the key dragon is (``chasers_far=False``): 0.6%,
+    28.7% and 52.7 steps (at most 189) for random actions, 97.7% and 20.5 steps
+    for the scripted policy. Both sets are the same with and without
+    ``one_sacrifice`` (to the 0.1% shown). Without ``one_sacrifice`` (every agent
+    on the key dragon's cell dies), in 27.5% of the episodes of a trained MA-POCA
+    several agents reached the key dragon in the same step and all died, which
+    ended 6% of them in failure.
 
 Observation of agent ``i`` (all egocentric; ``R = view_radius``; an entity is
 visible when its Chebyshev distance is at most ``R``; invisible entries are 0)
@@ -98,9 +114,9 @@ original's 7 actions include rotations, which a grid without headings does not n
 Parameters (``envs.make("dungeon_escape", **overrides)``)
     num_agents (3), num_chasers (0), size (7), view_radius (4),
     dragon_speed_min (0.2), dragon_speed_max (0.5), max_steps (50; the original's
-    3000 decisions in a far larger room), one_sacrifice (False). The hard variant's
-    registered defaults: num_agents 5, num_chasers 2, size 9, dragon speeds 0.1,
-    max_steps 300, one_sacrifice True.
+    3000 decisions in a far larger room), one_sacrifice (False), chasers_far
+    (False). The hard variant's registered defaults: num_agents 5, num_chasers 2,
+    size 9, dragon speeds 0.1, max_steps 300, one_sacrifice True, chasers_far True.
 """
 
 from __future__ import annotations
@@ -129,6 +145,9 @@ class DungeonParams:
     # One agent dies when several touch the key dragon in one step (the original's
     # first touch removes the dragon); False: every agent on its cell dies.
     one_sacrifice: bool = False
+    # Chasers start far from the door and the key dragon, near the two far corners
+    # (the original hard scene's), instead of in the key dragon's columns.
+    chasers_far: bool = False
 
     def validate(self) -> None:
         core.require(self.num_agents >= 2, f"num_agents must be >= 2, got {self.num_agents}")
@@ -192,6 +211,9 @@ class DungeonEscape(core.Env):
         mid = S // 2
         u = u[2 * A :]
         dragon_pos = jnp.stack([mid - 1 + uniform_index(u[:D], 2), uniform_index(u[D : 2 * D], S)], axis=-1)
+        if p.chasers_far:  # chaser c at column S - 3, rows 1 and S - 2 in turn
+            far = jnp.asarray([[S - 3, 1 if c % 2 else S - 2] for c in range(D)], jnp.int32)
+            dragon_pos = jnp.where((jnp.arange(D) > 0)[:, None], far, dragon_pos)
         speed = p.dragon_speed_min + u[2 * D] * (p.dragon_speed_max - p.dragon_speed_min)
         return DungeonState(
             agent_pos=agent_pos.astype(jnp.int32),
@@ -451,5 +473,6 @@ register(
         dragon_speed_max=0.1,
         max_steps=300,
         one_sacrifice=True,
+        chasers_far=True,
     ),
 )
