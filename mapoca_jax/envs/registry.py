@@ -61,9 +61,16 @@ def make(name: str, **overrides: Any) -> Env:
 
     ``jaxmarl:NAME`` wraps JaxMARL's ``NAME`` (``overrides`` are the keyword
     arguments of ``jaxmarl.make``; see :mod:`mapoca_jax.envs.jaxmarl_adapter`).
+    ``frame_stack=k`` (any environment) stacks every slot's last ``k``
+    observations (:mod:`mapoca_jax.envs.frame_stack`).
     Raises ``ValueError`` naming the valid choices for an unknown environment or
     parameter, and the rule broken for an invalid value.
     """
+    if "frame_stack" in overrides:
+        from mapoca_jax.envs import frame_stack
+
+        frames = overrides.pop("frame_stack")
+        return frame_stack.wrap(make(name, **overrides), frames)
     if name.startswith(JAXMARL_PREFIX):
         from mapoca_jax.envs import jaxmarl_adapter
 
