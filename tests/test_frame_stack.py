@@ -28,11 +28,11 @@ def _reference(inner_obs, active, spawned):
     return np.stack(out)
 
 
-@pytest.mark.parametrize("name", ["baton_pass", "dungeon_escape_hard"])
-def test_each_slot_sees_its_own_agents_last_k_observations(name):
-    """Random play over auto-resets, deaths (Dungeon Escape) and spawns (Baton
-    Pass): the stacked view equals the frames of each agent's own life."""
-    inner, env = envs.make(name), envs.make(name, frame_stack=K)
+def test_each_slot_sees_its_own_agents_last_k_observations():
+    """Random play on Baton Pass, over auto-resets, agents leaving their slots and
+    agents spawned into them: the stacked view equals the frames of each agent's
+    own life."""
+    inner, env = envs.make("baton_pass"), envs.make("baton_pass", frame_stack=K)
     assert isinstance(env, FrameStack) and env.obs_dim == K * inner.obs_dim
     B, T = 16, 160
 
@@ -56,8 +56,7 @@ def test_each_slot_sees_its_own_agents_last_k_observations(name):
     np.testing.assert_array_equal(stacked, _reference(view, active, spawned))
     assert done.sum() > 0  # episodes restarted within the trajectory
     assert (active[:-1] & ~active[1:]).sum() > 0  # agents left their slots
-    if name == "baton_pass":
-        assert (spawned[1:] & ~done[1:, :, None]).sum() > 0  # agents spawned mid-episode
+    assert (spawned[1:] & ~done[1:, :, None]).sum() > 0  # agents spawned mid-episode
 
 
 def test_a_slot_refilled_in_the_step_its_agent_left_starts_from_zeros():

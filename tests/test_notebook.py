@@ -16,6 +16,7 @@ TINY = {
     "BUDGET_SCALE": 0.001,
     "BUDGETS": {"dungeon_escape": 2_000_000},  # x 0.001: 16 updates of 8 x 16 steps
     "SEEDS": (0, 1),
+    "ALGOS": ("mapoca", "ippo"),  # the notebook's code is the same for every algorithm
     "SETTINGS": dict(num_envs=8, num_steps=16, num_epochs=1, num_minibatches=2, hidden=16, layers=1),
 }
 
@@ -46,11 +47,11 @@ def test_notebook_runs_headless_at_a_tiny_budget(tmp_path):
     outputs = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])]
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
-    for algo in ("coma", "mapoca", "ippo"):
+    for algo in ("mapoca", "ippo"):
         assert f"dungeon_escape  {algo}" in text, text
     assert any("image/png" in o.get("data", {}) for o in outputs), "no figure"
     tables = [o["data"]["text/markdown"] for o in outputs if "text/markdown" in o.get("data", {})]
-    assert len(tables) == 1 and tables[0].count("| dungeon_escape |") == 3, tables
+    assert len(tables) == 1 and tables[0].count("| dungeon_escape |") == 2, tables
     assert json.loads(out.read_text())["cells"]  # the executed copy was written
     print(f"tiny notebook: {elapsed:.0f} s")
 

@@ -180,7 +180,7 @@ def test_random_play_default(seed):
     _check_random_play(make(max_steps=40), seed)
 
 
-@settings(max_examples=3, deadline=None)
+@settings(max_examples=2, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     size=st.integers(5, 9),

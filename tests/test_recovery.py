@@ -275,6 +275,7 @@ def test_one_writer_per_run_folder_and_a_dead_holder_is_taken_over(tmp_path, cap
             assert holder.poll() is None and time.monotonic() < deadline, holder.communicate()[1][-2000:]
             time.sleep(0.05)
         assert (run / ".lock").read_text().split()[0] == str(holder.pid)
+        holder.send_signal(signal.SIGSTOP)  # a stopped process holds its lock, and no CPU
         second = train_process(["--resume", str(run)], cache)
         _, err = second.communicate(timeout=240)
         assert second.returncode == 2, err[-2000:]

@@ -23,9 +23,18 @@ from mapoca_jax.logger import TIMING_KEYS
 from mapoca_jax.train import main
 from mapoca_jax.trainer import make_trainer
 
-# 40 updates of 512 env steps: long enough (several seconds) to be killed mid-way.
+# 40 updates of 512 env steps of independent PPO (a checkpoint holds the same
+# RunnerState for every algorithm, and its program compiles fastest): long enough to
+# be killed mid-way.
 RESUMABLE = dict(
-    total_steps=40 * 512, num_envs=16, num_steps=32, num_minibatches=2, hidden=16, num_epochs=1, log_every=1
+    algo="ippo",
+    total_steps=40 * 512,
+    num_envs=16,
+    num_steps=32,
+    num_minibatches=2,
+    hidden=16,
+    num_epochs=1,
+    log_every=1,
 )
 
 

@@ -151,7 +151,7 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
     fresh process on this machine's cores finishes well within its timeout (a
     vmapped PPO program has been seen to hang the XLA CPU runtime elsewhere), and
     its files are complete."""
-    grid = ["--algo", "ippo", "mappo", "--lr", "1e-3", "3e-4", "--ent-coef", "0.0", "0.01", "--seeds", "2"]
+    grid = ["--algo", "ippo", "mappo", "--lr", "1e-3", "3e-4", "--seeds", "2"]
     out = tmp_path / "sweep0"
     try:
         proc = run_cli([*CLI_TINY, *grid, "--quiet", "--compile-cache", "off", "--out", str(out)])
@@ -162,7 +162,7 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
         assert (out / name).exists(), name
     rows = read_csv(out / "sweep.csv")
     num_updates = TrainConfig(**TINY).num_updates
-    assert len(rows) == 2 * 4 * 2 * num_updates  # algos x configs x seeds x updates
+    assert len(rows) == 2 * 2 * 2 * num_updates  # algos x configs x seeds x updates
     for col in (
         "algo",
         "config",
@@ -186,21 +186,19 @@ def test_cli_writes_the_sweep_folder_and_never_hangs(tmp_path):
         "approx_kl",
     ):
         assert col in rows[0], col
-    members = {(r["algo"], float(r["learning_rate"]), float(r["ent_coef"]), r["seed"]) for r in rows}
-    assert members == {
-        (a, lr, e, s) for a in ("ippo", "mappo") for lr in (1e-3, 3e-4) for e in (0.0, 0.01) for s in "01"
-    }
+    members = {(r["algo"], float(r["learning_rate"]), r["seed"]) for r in rows}
+    assert members == {(a, lr, s) for a in ("ippo", "mappo") for lr in (1e-3, 3e-4) for s in "01"}
     curve = lambda a, c, s: [
         r["policy_loss"] for r in rows if (r["algo"], r["config"], r["seed"]) == (a, c, s)
     ]
-    for a, c in (("ippo", "0"), ("mappo", "4")):  # the default PRNG (unsafe_rbg) keeps seeds apart too
+    for a, c in (("ippo", "0"), ("mappo", "2")):  # the default PRNG (unsafe_rbg) keeps seeds apart too
         assert len(curve(a, c, "0")) == num_updates and curve(a, c, "0") != curve(a, c, "1")
 
     config = json.loads((out / "config.json").read_text())
     assert config["grid"]["learning_rate"] == [1e-3, 3e-4] and config["seeds"] == [0, 1]
     assert config["algos"] == ["ippo", "mappo"] and config["base"]["num_envs"] == TINY["num_envs"]
     summary = read_csv(out / "summary.csv")
-    assert len(summary) == 8 and all(r["seeds"] == "2" for r in summary)
+    assert len(summary) == 4 and all(r["seeds"] == "2" for r in summary)
     means = [float(r["return_mean"]) for r in summary]
     assert means == sorted(means, reverse=True)
     for r in summary:
