@@ -74,8 +74,8 @@ Where the chasers start
     variant first had them), they often stood next to the key dragon, and MA-POCA
     with the trainer's defaults plateaued at a success rate of 0.77 over 3 seeds
     and 2M steps: its agents walked into them, 1.2 deaths to a chaser per episode,
-    0.84 of them into one that had not moved. With ``chasers_far`` it passed 0.9
-    by 0.35M steps (seed 0; ``docs/paper_comparison`` has the figures).
+    0.84 of them into one that had not moved. With ``chasers_far`` it ends at
+    0.959 +- 0.004 over 5 seeds, each past 0.9 (``docs/paper_comparison``).
 
 Reference figures (hard variant, defaults; :func:`episode_outcomes` over 2048
 episodes, ``jax.random.key(0)``)
