@@ -23,7 +23,7 @@ from typing import Any
 
 import jax
 
-from mapoca_jax.config import HPARAM_NAMES
+from mapoca_jax.config import ADDED_LATER, HPARAM_NAMES
 from mapoca_jax.logger import WriteError
 
 # 2: the RunnerState holds ``spawned`` (the new agents of the current observations).
@@ -144,7 +144,7 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint {where} is unreadable ({meta_file}: {err})") from None
         if meta.get("format") != FORMAT or "config" not in meta:
             raise CheckpointError(f"checkpoint {where} is not a mapoca-jax checkpoint of format {FORMAT}")
-        _check_config(meta["config"], config_dict(config), where)
+        _check_config({**ADDED_LATER, **meta["config"]}, config_dict(config), where)
 
         ocp = _ocp()
         abstract = jax.eval_shape(storable, template)

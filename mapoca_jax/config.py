@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from mapoca_jax import algos, distributed, envs
-from mapoca_jax.networks import INITS
+from mapoca_jax.networks import INITS, MEMORIES
 
 PRESETS = ("none", "paper")
 PRNG_IMPLS = ("threefry2x32", "rbg", "unsafe_rbg")
@@ -121,6 +121,12 @@ class TrainConfig:
         "initialisation of the networks: {inits} "
         "(mlagents: as ML-Agents' POCA networks, see mapoca_jax/networks.py)",
     )
+    memory: str = _field(
+        "none",
+        "memory of the actor and of the critic's per-agent encoders: {memories} "
+        "(gru: a GRU over each agent's life, reset where a new agent takes a slot; minibatches "
+        "are then whole environments' segments, so num-minibatches must divide num-envs)",
+    )
     preset: str = _field(
         "none",
         "start from a preset: {presets}. paper: the paper's (ML-Agents') "
@@ -179,6 +185,7 @@ def help_choices() -> dict[str, str]:
         "prng_impls": ", ".join(PRNG_IMPLS),
         "inits": ", ".join(INITS),
         "presets": ", ".join(PRESETS),
+        "memories": ", ".join(MEMORIES),
     }
 
 
@@ -248,6 +255,13 @@ def validate(config: TrainConfig) -> None:
             f"num_envs * num_steps = {config.batch_size} does not divide into "
             f"{config.num_minibatches} minibatches"
         )
+    if config.memory not in MEMORIES:
+        raise ValueError(f"unknown memory {config.memory!r}; choose one of: {', '.join(MEMORIES)}")
+    if config.memory != "none" and config.num_envs % config.num_minibatches:
+        raise ValueError(
+            f"with memory {config.memory!r} minibatches are whole environments: num_envs "
+            f"({config.num_envs}) must divide into {config.num_minibatches} minibatches"
+        )
     _validate_devices(config)
     if config.total_steps < config.batch_size:
         raise ValueError(
@@ -285,18 +299,31 @@ def _validate_devices(config: TrainConfig) -> None:
         raise ValueError(
             f"num_envs ({config.num_envs}) and the minibatch size ({minibatch}) must divide over {n} devices"
         )
+    envs_per_minibatch = config.num_envs // config.num_minibatches
+    if config.memory != "none" and envs_per_minibatch % n:
+        raise ValueError(
+            f"with memory {config.memory!r} a minibatch's {envs_per_minibatch} environments "
+            f"must divide over {n} devices"
+        )
+
+
+# Fields added after run folders were first written, with the value that an older
+# folder's config (which lacks the key) meant.
+ADDED_LATER: dict[str, Any] = {"memory": "none"}
 
 
 def config_from_dict(raw: Any, where: str = "config") -> TrainConfig:
     """A ``TrainConfig`` from JSON-style data (a run folder's ``config.json``),
     checked field by field: an object with exactly ``TrainConfig``'s keys, each of
     the type of its default (an integer for an int, a finite number for a float,
-    a string for a string) and ``env_kwargs`` an object of plain values. Nothing
+    a string for a string) and ``env_kwargs`` an object of plain values (a key of
+    ``ADDED_LATER`` may be absent, as in a folder written before it existed). Nothing
     is built from it here; ``validate()`` checks the values. ``ValueError`` (one
     line, naming ``where`` and the field) otherwise."""
     if not isinstance(raw, dict):
         raise ValueError(f"{where}: expected a JSON object, got {type(raw).__name__}")
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    raw = {**{k: v for k, v in ADDED_LATER.items() if k not in raw}, **raw}
     unknown, missing = sorted(set(raw) - set(fields)), sorted(set(fields) - set(raw))
     if unknown or missing:
         parts = [f"unknown key(s) {', '.join(unknown)}"] * bool(unknown)

@@ -34,6 +34,7 @@ BATCHED_FIELDS = (
     "episode_return",
     "episode_length",
     "episode_info",
+    "hidden",
 )
 
 

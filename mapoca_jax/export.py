@@ -21,6 +21,13 @@ package:
     ``num_actions``, ``num_agents``, the algorithm, the platforms, the sha256 of the
     parameters and the versions that wrote it.
 
+A recurrent actor (``--memory gru``) carries each agent's memory ``f32[n, H]``
+from call to call: ``act(obs, action_mask, start bool[n], memory) -> (int32[n],
+memory)`` (and ``act(key, obs, action_mask, start, memory)``), where ``start``
+marks the agents whose life begins at this observation (their memory restarts
+from zeros) and the first call's memory is ``zeros [n, H]``; ``policy.json`` gives
+``memory`` and ``memory_size``. ONNX export is for actors without memory.
+
 ``n`` is symbolic: any number of agents (or of environments times agents) in one
 call. The functions are lowered for CPU and CUDA (``--platforms``). Loading::
 
@@ -44,6 +51,7 @@ import jax.numpy as jnp
 from mapoca_jax import cli, logger
 from mapoca_jax.algos.losses import sample_categorical
 from mapoca_jax.evaluate import load_actor
+from mapoca_jax.networks import RecurrentActor
 
 PLATFORMS = ("cpu", "cuda")
 FILES = ("greedy.jaxexport", "sample.jaxexport", "policy.json")
@@ -52,6 +60,8 @@ FILES = ("greedy.jaxexport", "sample.jaxexport", "policy.json")
 def actor_functions(actor: Any, actor_params: Any) -> tuple[Any, Any]:
     """``(greedy, sample)``: the actor with its parameters closed over, as the two
     functions that are exported (also what the tests compare them with)."""
+    if isinstance(actor, RecurrentActor):
+        return _recurrent_functions(actor, actor_params)
 
     def greedy(obs: jax.Array, action_mask: jax.Array) -> jax.Array:
         return jnp.argmax(actor.apply(actor_params, obs, action_mask), -1).astype(jnp.int32)
@@ -60,6 +70,27 @@ def actor_functions(actor: Any, actor_params: Any) -> tuple[Any, Any]:
         key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
         probs = jax.nn.softmax(actor.apply(actor_params, obs, action_mask), -1)
         return sample_categorical(key, probs).astype(jnp.int32)
+
+    return greedy, sample
+
+
+def _recurrent_functions(actor: RecurrentActor, actor_params: Any) -> tuple[Any, Any]:
+    """``actor_functions`` of a recurrent actor: one step of every given agent's
+    memory (each row is a live agent) and its action."""
+
+    def step(obs, action_mask, start, memory):
+        live = jnp.ones(start.shape, bool)
+        memory, logits = actor.apply(actor_params, memory, obs, action_mask, start, live)
+        return logits, memory
+
+    def greedy(obs, action_mask, start, memory):
+        logits, memory = step(obs, action_mask, start, memory)
+        return jnp.argmax(logits, -1).astype(jnp.int32), memory
+
+    def sample(key_data, obs, action_mask, start, memory):
+        key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
+        logits, memory = step(obs, action_mask, start, memory)
+        return sample_categorical(key, jax.nn.softmax(logits, -1)).astype(jnp.int32), memory
 
     return greedy, sample
 
@@ -76,15 +107,22 @@ def export_actor(
 
     trainer, actor_params = load_actor(run_dir)
     env = trainer.env
+    recurrent = isinstance(trainer.actor, RecurrentActor)
+    if recurrent and onnx:
+        raise ValueError("--onnx exports actors without memory; this run's is recurrent (--memory gru)")
     greedy, sample = actor_functions(trainer.actor, actor_params)
     (n,) = export.symbolic_shape("n")
     obs = jax.ShapeDtypeStruct((n, env.obs_dim), jnp.float32)
     mask = jax.ShapeDtypeStruct((n, env.num_actions), jnp.bool_)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
+    inputs = (obs, mask)
+    if recurrent:
+        start = jax.ShapeDtypeStruct((n,), jnp.bool_)
+        inputs += (start, jax.ShapeDtypeStruct((n, trainer.config.hidden), jnp.float32))
     try:
         exported = {
-            "greedy.jaxexport": export.export(jax.jit(greedy), platforms=tuple(platforms))(obs, mask),
-            "sample.jaxexport": export.export(jax.jit(sample), platforms=tuple(platforms))(key, obs, mask),
+            "greedy.jaxexport": export.export(jax.jit(greedy), platforms=tuple(platforms))(*inputs),
+            "sample.jaxexport": export.export(jax.jit(sample), platforms=tuple(platforms))(key, *inputs),
         }
         blobs = {name: bytes(e.serialize()) for name, e in exported.items()}
     except ImportError as err:  # serialization needs flatbuffers
@@ -94,6 +132,12 @@ def export_actor(
     if onnx:
         blobs["actor.onnx"] = _onnx(trainer.actor, actor_params, obs, mask)
     config = trainer.config
+    if recurrent:
+        signature = "obs f32[n, obs_dim], action_mask bool[n, num_actions], start bool[n]"
+        functions = {
+            "greedy.jaxexport": f"act({signature}, memory f32[n, memory_size]) -> (int32[n], memory)",
+            "sample.jaxexport": "act(key u32[2], obs, action_mask, start, memory) -> (int32[n], memory)",
+        }
     meta = {
         "env": config.env,
         "env_kwargs": dict(config.env_kwargs),
@@ -102,10 +146,13 @@ def export_actor(
         "num_actions": env.num_actions,
         "num_agents": env.num_agents,
         "platforms": list(platforms),
+        "memory": config.memory,
+        "memory_size": config.hidden if recurrent else 0,
         "functions": {
             "greedy.jaxexport": "act(obs f32[n, obs_dim], action_mask bool[n, num_actions]) -> int32[n]",
             "sample.jaxexport": "act(key u32[2], obs, action_mask) -> int32[n] (threefry key data)",
         },
+        **({"functions": functions} if recurrent else {}),
         "actor_params_sha256": hashlib.sha256(serialization.to_bytes(actor_params)).hexdigest(),
         "jax": jax.__version__,
         "run": os.path.abspath(run_dir),

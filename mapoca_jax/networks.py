@@ -191,6 +191,111 @@ class Actor(nn.Module):
         return masked_logits(logits, action_mask)
 
 
+MEMORIES = ("none", "gru")  # TrainConfig.memory, --memory
+
+
+class Memory(nn.Module):
+    """A GRU over each agent's life: the recurrent encoder of ``--memory gru``.
+
+    ``(carry [..., A, H], obs [..., A, D], start [..., A], active [..., A]) ->
+    (carry, carry)``, one step::
+
+        x_t = swish(W o_t)
+        h_t = active_t * GRU(h_{t-1} * (1 - start_t), x_t)
+
+    ``start`` marks the slots whose agent's life begins at this observation (the
+    time step's ``spawned``: the episode's reset, a spawn, or a new agent in a slot
+    vacated at the step before), so no agent inherits another's memory; an empty
+    slot holds the zero state. The new state is also the feature the network
+    after it reads (zero for an empty slot, as an empty slot's observation)."""
+
+    hidden: int = 64
+    init_scheme: str = "default"
+
+    @nn.compact
+    def __call__(
+        self, carry: jax.Array, obs: jax.Array, start: jax.Array, active: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        x = nn.swish(Dense(self.hidden, kernel_init=layer_init(self.init_scheme, "body"))(obs))
+        carry = jnp.where(start[..., None], 0.0, carry)
+        carry, _ = nn.GRUCell(self.hidden)(carry, x)
+        carry = jnp.where(active[..., None], carry, 0.0)
+        return carry, carry
+
+    def initial(self, batch: tuple[int, ...]) -> jax.Array:
+        """The zero state ``[*batch, H]`` (``batch`` ends with the agent axis)."""
+        return jnp.zeros((*batch, self.hidden), jnp.float32)
+
+
+def run_memory(
+    memory: Memory,
+    params: Any,
+    carry: jax.Array,
+    obs: jax.Array,
+    start: jax.Array,
+    active: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """``memory`` over a sequence from ``carry [B, A, H]``: ``obs [T, B, A, D]``,
+    ``start`` and ``active [T, B, A]`` -> (final carry ``[B, A, H]``, features
+    ``[T, B, A, H]``), a ``lax.scan`` of :class:`Memory`'s step."""
+
+    def step(h, inputs):
+        return memory.apply(params, h, *inputs)
+
+    return jax.lax.scan(step, carry, (obs, start, active))
+
+
+class RecurrentActor(nn.Module):
+    """The actor of ``--memory gru``: a :class:`Memory` before an :class:`Actor`.
+
+    ``(carry [..., A, H], obs [..., A, D], action_mask [..., A, U], start [..., A],
+    active [..., A]) -> (carry, logits [..., A, U])``, one step of every agent's
+    recurrence (see :class:`Memory`) then the actor's MLP on its state.
+    :meth:`sequence` runs it over a segment ``[T, ...]``."""
+
+    num_actions: int
+    hidden: int = 64
+    layers: int = 2
+    init_scheme: str = "default"
+
+    def setup(self) -> None:
+        self.memory = Memory(self.hidden, self.init_scheme)
+        self.head = Actor(self.num_actions, self.hidden, self.layers, self.init_scheme)
+
+    def __call__(
+        self,
+        carry: jax.Array,
+        obs: jax.Array,
+        action_mask: jax.Array,
+        start: jax.Array,
+        active: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        carry, x = self.memory(carry, obs, start, active)
+        return carry, self.head(x, action_mask)
+
+    def initial(self, batch: tuple[int, ...]) -> jax.Array:
+        """The zero state ``[*batch, H]``."""
+        return jnp.zeros((*batch, self.hidden), jnp.float32)
+
+
+def run_actor(
+    actor: RecurrentActor,
+    params: Any,
+    carry: jax.Array,
+    obs: jax.Array,
+    action_mask: jax.Array,
+    start: jax.Array,
+    active: jax.Array,
+) -> tuple[jax.Array, jax.Array]:
+    """``actor`` over a segment from ``carry [B, A, H]`` (``obs [T, B, A, D]``, ...)
+    -> (final carry, logits ``[T, B, A, U]``)."""
+
+    def step(h, inputs):
+        return actor.apply(params, h, *inputs)
+
+    return jax.lax.scan(step, carry, (obs, action_mask, start, active))
+
+
 def masked_logits(logits: jax.Array, action_mask: jax.Array) -> jax.Array:
     """``logits [..., U]`` with ``MASKED_LOGIT`` on the unavailable actions
     (``action_mask [..., U]``). An agent with no available action (an empty slot,

@@ -1,22 +1,24 @@
 """Acting in environments: the policy acts on the live slots, the environments step.
 
-``act_and_step`` is that one step (``live_actions``, then the environment's
-step), shared by the trainer's rollout scan (``mapoca_jax.trainer``, which takes
-the log-probabilities of the actions between the two: ``env.step_batch`` over
-``[B]`` environments), by
-evaluation (``first_episodes``: a scan of ``env.step`` vmapped over
-``[num_envs]``) and by GIF recording (``record``: ``env.step_no_reset`` on one
-environment, stepped from the host because every state is rendered there).
+``live_actions`` is a policy's actions on the live slots, which the trainer's
+rollout scan (``mapoca_jax.trainer``) takes with their log-probabilities before
+``env.step_batch`` over ``[B]`` environments. ``act_and_step`` is one such step
+with a policy that may carry a state, shared by evaluation (``first_episodes``:
+a scan of ``env.step`` vmapped over ``[num_envs]``) and by GIF recording
+(``record``: ``env.step_no_reset`` on one environment, stepped from the host
+because every state is rendered there).
 
 A ``Policy`` maps ``(key, obs [..., A, D], action_mask [..., A, U])`` to actions
 ``[..., A]``: ``uniform_policy`` (uniform among the available actions) or
-``actor_policy`` (a trained actor, greedy or sampled).
+``actor_policy`` (a trained actor, greedy or sampled). A policy with memory
+(``--memory gru``) is a ``RecurrentPolicy``, which carries a state from step to
+step; evaluation and recording take either (``as_recurrent``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +26,7 @@ import numpy as np
 
 from mapoca_jax import envs
 from mapoca_jax.algos.losses import sample_categorical
-from mapoca_jax.networks import masked_logits
+from mapoca_jax.networks import RecurrentActor, masked_logits
 
 # policy(key, obs [..., A, D], action_mask [..., A, U]) -> actions [..., A]
 Policy = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -38,14 +40,45 @@ def uniform_policy(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> ja
     return jax.random.categorical(key, masked_logits(jnp.zeros(action_mask.shape), action_mask))
 
 
-def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy:
-    """The policy of ``actor`` (a ``networks.Actor``) with ``actor_params``: the most
-    likely available action of every agent (``greedy``) or one sampled from the
-    actor's probabilities."""
+class RecurrentPolicy(NamedTuple):
+    """A policy that carries a state: ``initial(batch) -> carry`` for the agent
+    slots ``batch = (..., A)``, and ``act(key, carry, obs [..., A, D], action_mask
+    [..., A, U], start [..., A], active [..., A]) -> (actions [..., A], carry)``,
+    ``start`` marking the slots whose agent is new (``TimeStep.spawned``)."""
+
+    initial: Callable[[tuple[int, ...]], Any]
+    act: Callable[..., tuple[jax.Array, Any]]
+
+
+def as_recurrent(policy: Policy | RecurrentPolicy) -> RecurrentPolicy:
+    """``policy`` as a ``RecurrentPolicy`` (a ``Policy`` carries nothing)."""
+    if isinstance(policy, RecurrentPolicy):
+        return policy
+    return RecurrentPolicy(
+        initial=lambda batch: (),
+        act=lambda key, carry, obs, action_mask, start, active: (policy(key, obs, action_mask), carry),
+    )
+
+
+def _choose(logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
+    return jnp.argmax(logits, -1) if greedy else sample_categorical(key, jax.nn.softmax(logits, -1))
+
+
+def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy | RecurrentPolicy:
+    """The policy of ``actor`` with ``actor_params``: the most likely available
+    action of every agent (``greedy``) or one sampled from the actor's
+    probabilities. A ``networks.Actor`` gives a ``Policy``, a
+    ``networks.RecurrentActor`` a ``RecurrentPolicy`` (its memory the carry)."""
+    if isinstance(actor, RecurrentActor):
+
+        def act(key, carry, obs, action_mask, start, active):
+            carry, logits = actor.apply(actor_params, carry, obs, action_mask, start, active)
+            return _choose(logits, key, greedy), carry
+
+        return RecurrentPolicy(initial=actor.initial, act=act)
 
     def policy(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
-        logits = actor.apply(actor_params, obs, action_mask)
-        return jnp.argmax(logits, -1) if greedy else sample_categorical(key, jax.nn.softmax(logits, -1))
+        return _choose(actor.apply(actor_params, obs, action_mask), key, greedy)
 
     return policy
 
@@ -59,30 +92,32 @@ def live_actions(
 
 
 def act_and_step(
-    policy: Policy,
+    policy: RecurrentPolicy,
     step: Step,
     key_act: jax.Array,
     key_env: jax.Array,
     env_state: Any,
-    obs: jax.Array,
-    action_mask: jax.Array,
-    active: jax.Array,
-) -> tuple[Any, envs.TimeStep, jax.Array]:
-    """One step: ``policy`` acts (with ``key_act``) on the live slots
-    (``live_actions``), then ``step`` advances the environments with ``key_env``.
-    ``obs [..., A, D]``, ``action_mask [..., A, U]``, ``active [..., A]``; returns
-    ``(env_state, ts, actions [..., A])``."""
-    action = live_actions(policy, key_act, obs, action_mask, active)
+    carry: Any,
+    ts: envs.TimeStep,
+) -> tuple[Any, envs.TimeStep, Any, jax.Array]:
+    """One step: ``policy`` acts (with ``key_act``) on the live slots of the time
+    step ``ts`` (its ``obs [..., A, D]``, ``action_mask [..., A, U]``, ``spawned``
+    and ``active [..., A]``; 0 on empty slots, which the environment ignores),
+    then ``step`` advances the environments with ``key_env``. Returns
+    ``(env_state, ts, carry, actions [..., A])``."""
+    action, carry = policy.act(key_act, carry, ts.obs, ts.action_mask, ts.spawned, ts.active)
+    action = jnp.where(ts.active, action, 0)
     env_state, ts = step(key_env, env_state, action)
-    return env_state, ts, action
+    return env_state, ts, carry, action
 
 
 def first_episodes(
-    env: envs.Env, key: jax.Array, num_envs: int, policy: Policy = uniform_policy
+    env: envs.Env, key: jax.Array, num_envs: int, policy: Policy | RecurrentPolicy = uniform_policy
 ) -> dict[str, np.ndarray]:
     """Team return, success and length of each environment's first episode ``[num_envs]``
     (and whether it ``finished`` within ``env.max_steps`` steps) under ``policy``
     (a batched policy: obs ``[num_envs, A, D]``)."""
+    policy = as_recurrent(policy)
     batched_step = jax.vmap(env.step)
 
     def step(k: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, envs.TimeStep]:
@@ -92,19 +127,20 @@ def first_episodes(
         k_reset, k_steps = jax.random.split(key)
         state, ts = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
         zeros = jnp.zeros((num_envs,), jnp.float32)
-        carry = (state, ts, zeros, zeros, zeros, jnp.zeros((num_envs,), bool))
+        memory = policy.initial(ts.active.shape)
+        carry = (state, ts, memory, zeros, zeros, zeros, jnp.zeros((num_envs,), bool))
 
         def body(carry, k):
-            state, ts, ret, success, length, finished = carry
+            state, ts, memory, ret, success, length, finished = carry
             ka, ks = jax.random.split(k)
-            state, ts, _ = act_and_step(policy, step, ka, ks, state, ts.obs, ts.action_mask, ts.active)
+            state, ts, memory, _ = act_and_step(policy, step, ka, ks, state, memory, ts)
             live = ~finished
             ret = ret + live * (ts.group_reward + ts.reward.sum(-1))
             success = success + live * ts.info.get("success", jnp.zeros_like(ret))
             length = length + live
-            return (state, ts, ret, success, length, finished | ts.done), None
+            return (state, ts, memory, ret, success, length, finished | ts.done), None
 
-        (_, _, ret, success, length, finished), _ = jax.lax.scan(
+        (_, _, _, ret, success, length, finished), _ = jax.lax.scan(
             body, carry, jax.random.split(k_steps, env.max_steps)
         )
         return {"return": ret, "success": success, "length": length, "finished": finished}
@@ -113,22 +149,28 @@ def first_episodes(
 
 
 def record(
-    env: envs.Env, key: jax.Array, policy: Policy | None = None, max_frames: int | None = None
+    env: envs.Env,
+    key: jax.Array,
+    policy: Policy | RecurrentPolicy | None = None,
+    max_frames: int | None = None,
 ) -> list[np.ndarray]:
     """Frames ``[H, W, 3] uint8`` of one episode, first observation to the final one
     (at most ``max_frames`` steps, ``env.max_steps`` by default).
 
-    ``policy(key, obs [A, D], action_mask [A, U]) -> actions [A]``; uniform over
-    available actions when None. Stepped from the host (one jitted policy call and
-    one jitted ``env.step_no_reset`` per step) so that every state is rendered."""
-    act = jax.jit(policy or uniform_policy)
+    ``policy(key, obs [A, D], action_mask [A, U]) -> actions [A]`` (or a
+    ``RecurrentPolicy``); uniform over available actions when None. Stepped from
+    the host (one jitted policy call and one jitted ``env.step_no_reset`` per
+    step) so that every state is rendered."""
+    policy = as_recurrent(policy or uniform_policy)
+    act = RecurrentPolicy(policy.initial, jax.jit(policy.act))
     step = jax.jit(env.step_no_reset)
     key, k_reset = jax.random.split(key)
     state, ts = jax.jit(env.reset)(k_reset)
+    memory = act.initial(ts.active.shape)
     frames = [env.render(state)]
     for _ in range(max_frames or env.max_steps):
         key, k_act, k_step = jax.random.split(key, 3)
-        state, ts, _ = act_and_step(act, step, k_act, k_step, state, ts.obs, ts.action_mask, ts.active)
+        state, ts, memory, _ = act_and_step(act, step, k_act, k_step, state, memory, ts)
         frames.append(env.render(state))
         if bool(ts.terminated | ts.truncated):
             break

@@ -38,7 +38,7 @@ from mapoca_jax.algos.losses import (
     sample_categorical,
 )
 from mapoca_jax.config import HParams, TrainConfig
-from mapoca_jax.networks import Actor
+from mapoca_jax.networks import Actor, Memory, RecurrentActor, run_actor, run_memory
 from mapoca_jax.rollout import live_actions
 
 
@@ -58,6 +58,9 @@ class RunnerState:
     episode_length: jax.Array  # [B]
     episode_info: dict[str, jax.Array]  # [B] each: info summed over the current episodes
     update: jax.Array  # [] int32
+    # --memory gru: the recurrent states after obs, {"actor", "critic"} [B, A, H]
+    # each (the actor's and the critic memory's); {} without memory
+    hidden: dict[str, jax.Array] = struct.field(default_factory=dict)
 
 
 class Trainer(NamedTuple):
@@ -65,7 +68,15 @@ class Trainer(NamedTuple):
     ``run_chunk(state, hp, n)`` (n updates, metrics stacked ``[n]``) and
     ``train(key, hp)`` (the whole run); ``rollout(state)`` (one segment with the
     critic's outputs, as an update collects it); and the two loop bodies of an
-    update, ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone)."""
+    update, ``rollout_step`` and ``minibatch_step`` (benchmarks compile them alone).
+
+    With ``--memory gru``, ``actor`` is a ``networks.RecurrentActor``,
+    ``critic_memory`` the ``networks.Memory`` before the algorithm's critic (None
+    without memory) and ``replay(params, traj, hidden)`` re-runs both over a
+    segment from the states ``hidden`` it started from (``RunnerState.hidden``
+    before the rollout), as the update does: ``(logits [T, B, A, U], critic
+    features [T, B, A, H])``; a minibatch is then ``(batch, targets, advantage,
+    hidden)`` of whole environments ``[T, M_envs, ...]``."""
 
     config: TrainConfig
     env: envs.Env
@@ -78,6 +89,8 @@ class Trainer(NamedTuple):
     rollout: Any  # ``state -> (state, trajectory [T, B, ...], episode stats)``
     rollout_step: Any  # the rollout scan's body, ``(state, None) -> (state, outputs)``
     minibatch_step: Any  # ``((params, opt_state), (batch, targets, advantage), hp)``
+    critic_memory: Any = None
+    replay: Any = None
 
 
 def as_key(key: jax.Array | int, impl: str) -> jax.Array:
@@ -115,7 +128,13 @@ def make_trainer(config: TrainConfig) -> Trainer:
     """The pure functions of a run of ``config`` (see ``Trainer``)."""
     env = envs.make(config.env, **dict(config.env_kwargs))
     algo = algos.make(config.algo, env, config)
-    actor = Actor(env.num_actions, hidden=config.hidden, layers=config.layers, init_scheme=config.init)
+    # With memory, the actor and the critic each read a GRU's state of every agent
+    # instead of its observation (networks.Memory); the algorithms' critics are the
+    # same networks on those features.
+    recurrent = config.memory == "gru"
+    net = dict(hidden=config.hidden, layers=config.layers, init_scheme=config.init)
+    actor = RecurrentActor(env.num_actions, **net) if recurrent else Actor(env.num_actions, **net)
+    critic_memory = Memory(config.hidden, config.init) if recurrent else None
     B, T, A = config.num_envs, config.num_steps, env.num_agents
     M = config.batch_size // config.num_minibatches
 
@@ -131,10 +150,22 @@ def make_trainer(config: TrainConfig) -> Trainer:
         key = as_key(key, config.prng_impl)
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         env_state, ts = jax.vmap(env.reset)(jax.random.split(k_env, B))
-        params = {
-            "actor": actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
-            "critic": algo.init(k_critic, ts.obs[0], jnp.zeros((A,), jnp.int32), ts.active[0]),
-        }
+        no_actions = jnp.zeros((A,), jnp.int32)
+        if recurrent:
+            first = (ts.obs[0], ts.spawned[0], ts.active[0])
+            h = actor.initial((A,))
+            params = {
+                "actor": actor.init(k_actor, h, ts.obs[0], ts.action_mask[0], *first[1:]),
+                "critic": algo.init(k_critic, h, no_actions, ts.active[0]),
+                "critic_memory": critic_memory.init(jax.random.fold_in(k_critic, 1), h, *first),
+            }
+            hidden = {"actor": actor.initial((B, A)), "critic": critic_memory.initial((B, A))}
+        else:
+            params = {
+                "actor": actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
+                "critic": algo.init(k_critic, ts.obs[0], no_actions, ts.active[0]),
+            }
+            hidden = {}
         opt_state = tx.init(params)
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.learning_rate, jnp.float32)
         return RunnerState(
@@ -150,12 +181,20 @@ def make_trainer(config: TrainConfig) -> Trainer:
             episode_length=jnp.zeros((B,), jnp.int32),
             episode_info={k: jnp.zeros((B,), jnp.float32) for k in env.info_keys},
             update=jnp.zeros((), jnp.int32),
+            hidden=hidden,
         )
 
     def rollout_step(rs: RunnerState, _=None):
         """One step of the rollout scan: the actor acts, the environments step."""
         key, k_act, k_env = jax.random.split(rs.key, 3)
-        logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+        if recurrent:  # a life's memory starts where it is spawned (rs.spawned)
+            life, params = (rs.spawned, rs.active), rs.params
+            h_actor, logits = actor.apply(params["actor"], rs.hidden["actor"], rs.obs, rs.action_mask, *life)
+            h_critic, _ = critic_memory.apply(params["critic_memory"], rs.hidden["critic"], rs.obs, *life)
+            hidden = {"actor": h_actor, "critic": h_critic}
+        else:
+            logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+            hidden = {}
         policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
         sample = lambda k, obs, mask: sample_categorical(k, policy)
         action = live_actions(sample, k_act, rs.obs, rs.action_mask, rs.active)
@@ -199,28 +238,63 @@ def make_trainer(config: TrainConfig) -> Trainer:
             episode_return=jnp.where(done, 0.0, episode_return),
             episode_length=jnp.where(done, 0, episode_length),
             episode_info={k: jnp.where(done, 0.0, v) for k, v in episode_info.items()},
+            hidden=hidden,
         )
-        return rs, (transition, ts.final_obs, policy, stats)
+        return rs, (transition, ts.final_obs, policy, stats, hidden.get("critic"))
 
     def rollout(rs: RunnerState) -> tuple[RunnerState, Trajectory, dict]:
-        critic_params = rs.params["critic"]
-        rs, (traj, next_obs, policy, stats) = jax.lax.scan(rollout_step, rs, None, length=T)
+        params = rs.params
+        rs, (traj, next_obs, policy, stats, features) = jax.lax.scan(rollout_step, rs, None, length=T)
+        obs = traj.obs
+        if recurrent:
+            # The critic reads its memory's state after each observation, and of
+            # the true next one: one more step from it (a fresh state where that
+            # observation's agent is new).
+            obs = features
+            life = (traj.next_spawned, traj.next_active)
+            _, next_obs = critic_memory.apply(params["critic_memory"], features, next_obs, *life)
         # The critic's rollout outputs for the whole segment at once ([T, B, ...]),
         # with the parameters that collected it: the same numbers as evaluating it
         # inside the scan, in T times fewer, T times larger products.
-        current = (traj.obs, traj.action, traj.active, traj.spawned)
+        current = (obs, traj.action, traj.active, traj.spawned)
         true_next = (next_obs, traj.next_active, traj.next_spawned)
-        critic_out = algo.rollout(critic_params, *current, *true_next, policy)
+        critic_out = algo.rollout(params["critic"], *current, *true_next, policy)
         return rs, traj.replace(critic=critic_out), jax.tree.map(jnp.sum, stats)
 
+    def replay(params, traj: Trajectory, hidden: dict) -> tuple[jax.Array, jax.Array]:
+        """The recurrences over a segment ``[T, B, ...]`` from ``hidden`` (each
+        ``[B, A, H]``, the states the rollout started from): the actor's logits
+        ``[T, B, A, U]`` and the critic memory's features ``[T, B, A, H]``.
+        Gradients flow through the whole segment and stop at its first state
+        (truncated back-propagation through ``num_steps`` steps)."""
+        life = (traj.spawned, traj.active)
+        _, logits = run_actor(actor, params["actor"], hidden["actor"], traj.obs, traj.action_mask, *life)
+        _, features = run_memory(critic_memory, params["critic_memory"], hidden["critic"], traj.obs, *life)
+        return logits, features
+
     def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
+        """The loss on a minibatch of env-steps ``[M, ...]``."""
         logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
+        return loss_of(params, batch, logits, batch, targets, advantage, hp)
+
+    def sequence_loss_fn(params, batch: Trajectory, targets, advantage, hidden, hp: HParams):
+        """The loss on a minibatch of whole environments' segments ``[T, M_envs, ...]``
+        (memory): the recurrences re-run from the rollout's first states."""
+        logits, features = replay(params, batch, hidden)
+        flat = lambda x: x.reshape((-1,) + x.shape[2:])
+        batch, logits, targets, advantage = jax.tree.map(flat, (batch, logits, targets, advantage))
+        return loss_of(params, batch, logits, batch.replace(obs=flat(features)), targets, advantage, hp)
+
+    def loss_of(params, batch: Trajectory, logits, critic_batch: Trajectory, targets, advantage, hp):
+        """``L = L_clip + L_critic - ent_coef * H`` from the actor's ``logits`` on
+        ``batch`` and the critic's loss on ``critic_batch`` (the same, or with its
+        memory's features for observations)."""
         log_prob, entropy = log_prob_and_entropy(logits, batch.action)
         policy_loss, clip_fraction = ppo_policy_loss(
             log_prob, batch.log_prob, advantage, batch.active, hp.clip_eps
         )
         entropy = masked_mean(entropy, batch.active)
-        critic_loss, critic_metrics = algo.critic_loss(params["critic"], batch, targets, hp)
+        critic_loss, critic_metrics = algo.critic_loss(params["critic"], critic_batch, targets, hp)
         total = policy_loss + critic_loss - hp.ent_coef * entropy
         metrics = {
             "loss": total,
@@ -234,13 +308,15 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
     def minibatch_step(carry, mb, hp: HParams):
         """One Adam step: ``carry = (params, opt_state)``, ``mb = (batch, targets,
-        advantage)`` of one minibatch -> ``(carry, metrics)``."""
+        advantage)`` of one minibatch (with memory, ``(batch, targets, advantage,
+        hidden)``) -> ``(carry, metrics)``."""
         params, opt_state = carry
-        grads, metrics = jax.grad(loss_fn, has_aux=True)(params, *mb, hp)
+        grads, metrics = jax.grad(sequence_loss_fn if recurrent else loss_fn, has_aux=True)(params, *mb, hp)
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), metrics
 
     def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
+        first_hidden = rs.hidden  # where the segment's recurrences start
         rs, traj, stats = rollout(rs)
         # The algorithm may refresh statistics it keeps in its critic parameters
         # (e.g. MAPPO's value normaliser); they reach the loss only through
@@ -251,10 +327,18 @@ def make_trainer(config: TrainConfig) -> Trainer:
         flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
 
         def epoch(carry, key):
-            permutation = shuffle_order(key, T * B)
-            shuffled = jax.tree.map(
-                lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
-            )
+            if recurrent:  # minibatches of whole environments, so sequences stay whole
+                order = shuffle_order(key, B)
+                n = config.num_minibatches
+                by_env = lambda x: jnp.swapaxes(x[:, order].reshape((T, n, -1) + x.shape[2:]), 0, 1)
+                first = lambda x: x[order].reshape((n, -1) + x.shape[1:])
+                shuffled = jax.tree.map(by_env, (traj, targets, advantage))
+                shuffled = (*shuffled, jax.tree.map(first, first_hidden))
+            else:
+                permutation = shuffle_order(key, T * B)
+                shuffled = jax.tree.map(
+                    lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
+                )
 
             return jax.lax.scan(lambda carry, mb: minibatch_step(carry, mb, hp), carry, shuffled)
 
@@ -280,7 +364,19 @@ def make_trainer(config: TrainConfig) -> Trainer:
         return run_chunk(init(key, hp), hp, config.num_updates)
 
     return Trainer(
-        config, env, algo, actor, init, update, run_chunk, train, rollout, rollout_step, minibatch_step
+        config,
+        env,
+        algo,
+        actor,
+        init,
+        update,
+        run_chunk,
+        train,
+        rollout,
+        rollout_step,
+        minibatch_step,
+        critic_memory,
+        replay if recurrent else None,
     )
 
 

@@ -24,6 +24,9 @@ from mapoca_jax.train import main
 
 # Where the algorithm does not matter: independent PPO compiles several times faster.
 FAST = {**TINY, "algo": "ippo"}
+# The folder the recovery tests start from is a recurrent run (--memory gru), so
+# that its resumes show the recurrent states saved and restored bitwise.
+RECURRENT = {**FAST, "memory": "gru"}
 
 
 def _rows(run) -> list[dict[str, str]]:
@@ -34,7 +37,7 @@ def _rows(run) -> list[dict[str, str]]:
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("recovery") / "tiny"
-    assert main(flags(FAST) + ["--out", str(out), "--quiet", "--checkpoint-every", "4"]) == 0
+    assert main(flags(RECURRENT) + ["--out", str(out), "--quiet", "--checkpoint-every", "4"]) == 0
     return out
 
 
@@ -59,6 +62,46 @@ def test_a_folder_killed_before_its_first_checkpoint_resumes_from_update_0(run_d
     assert "training" in capsys.readouterr().err
     assert (dead / "params.msgpack").read_bytes() == (run_dir / "params.msgpack").read_bytes()
     assert len(_rows(dead)) == 16
+
+
+def test_a_recurrent_run_is_evaluated_and_recorded_with_its_memory(run_dir, tmp_path, capsys):
+    from mapoca_jax import evaluate, rollout
+
+    trainer, actor = evaluate.load_actor(str(run_dir))
+    policy = rollout.actor_policy(trainer.actor, actor, greedy=True)
+    assert isinstance(policy, rollout.RecurrentPolicy)
+    gif = tmp_path / "episode.gif"
+    assert evaluate.main([str(run_dir), "--episodes", "8", "--gif", str(gif)]) == 0
+    assert "greedy" in capsys.readouterr().out and gif.stat().st_size > 0
+
+
+def test_a_recurrent_actor_is_exported_with_its_memory(run_dir, tmp_path, capsys):
+    """The exported step carries the memory as the project's policy does: two
+    steps from zeros, then a restart, give the project's actions and memories."""
+    import jax
+    from jax import export as jax_export
+
+    from mapoca_jax import evaluate, export, rollout
+
+    assert export.main([str(run_dir), "--out", str(tmp_path / "actor"), "--platforms", "cpu"]) == 0
+    meta = json.loads((tmp_path / "actor" / "policy.json").read_text())
+    assert meta["memory"] == "gru" and meta["memory_size"] == FAST["hidden"]
+    act = jax_export.deserialize((tmp_path / "actor" / "greedy.jaxexport").read_bytes())
+    trainer, actor = evaluate.load_actor(str(run_dir))
+    policy = rollout.actor_policy(trainer.actor, actor, greedy=True)
+    n, env = 5, trainer.env
+    obs = jax.random.normal(jax.random.key(1), (3, n, env.obs_dim))
+    mask, live = np.ones((n, env.num_actions), bool), np.ones(n, bool)
+    got = want = policy.initial((n,))
+    for t, start in enumerate([live, ~live, live]):
+        action, got = act.call(obs[t], mask, start, got)
+        expected, want = policy.act(None, want, obs[t], mask, start, live)
+        np.testing.assert_array_equal(action, expected)
+        np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+    with pytest.raises(SystemExit) as exc:
+        export.main([str(run_dir), "--out", str(tmp_path / "onnx"), "--onnx"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "recurrent" in err and err.count("\n") == 1, err
 
 
 def test_a_folder_with_rows_but_no_checkpoint_needs_overwrite(run_dir, tmp_path, capsys):
@@ -233,7 +276,8 @@ def test_resume_of_a_metrics_csv_without_a_newer_column(run_dir, tmp_path):
 # -- SIGTERM --------------------------------------------------------------------------
 def test_sigterm_saves_and_the_resumed_run_is_bitwise_the_uninterrupted_one(run_dir, tmp_path, monkeypatch):
     """What a scheduler sends before it kills: the chunk finishes, a checkpoint is
-    saved, the exit code is 143, and ``--resume`` ends where the whole run ended."""
+    saved, the exit code is 143, and ``--resume`` ends where the whole run ended
+    (a recurrent run: its memories are in the checkpoint)."""
     from mapoca_jax import logger
 
     stopped = tmp_path / "stopped"
@@ -245,7 +289,8 @@ def test_sigterm_saves_and_the_resumed_run_is_bitwise_the_uninterrupted_one(run_
             os.kill(os.getpid(), signal.SIGTERM)
 
     monkeypatch.setattr(logger.RunLog, "write", write_then_terminate)
-    argv = flags(FAST) + ["--out", str(stopped), "--quiet", "--checkpoint-every", "4", "--log-every", "1"]
+    chunks = ["--checkpoint-every", "4", "--log-every", "1"]
+    argv = flags(RECURRENT) + ["--out", str(stopped), "--quiet", *chunks]
     with pytest.raises(SystemExit) as exit_:
         main(argv)
     assert exit_.value.code == 143

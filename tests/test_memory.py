@@ -1,0 +1,154 @@
+"""Recurrent actors and critics (``--memory gru``): each agent's memory starts with
+its life, the update re-runs the rollout's recurrences exactly, and a recurrent
+policy evaluates like the one that trained."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import TINY
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapoca_jax import algos
+from mapoca_jax.algos.losses import log_prob_and_entropy
+from mapoca_jax.config import TrainConfig, config_from_dict
+from mapoca_jax.networks import Memory, run_memory
+from mapoca_jax.trainer import make_trainer
+
+H, D = 8, 5
+MEMORY = Memory(hidden=H)
+MEMORY_PARAMS = MEMORY.init(
+    jax.random.key(0), jnp.zeros((1, H)), jnp.zeros((1, D)), jnp.ones((1,), bool), jnp.ones((1,), bool)
+)
+run = jax.jit(lambda h, obs, start, active: run_memory(MEMORY, MEMORY_PARAMS, h, obs, start, active))
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    p_start=st.floats(0.0, 0.5),
+    p_active=st.floats(0.3, 1.0),
+)
+def test_a_memory_is_reset_exactly_where_a_life_starts(seed, p_start, p_active):
+    """Random sequences of spawns and deaths over 3 slots: each live slot's state at
+    t is the GRU run from zero over its own life's observations (from the last
+    ``start`` on), an empty slot's is zero, and the state carried into the segment
+    reaches only lives that began before it."""
+    rng = np.random.default_rng(seed)
+    T, A = 12, 3
+    obs = rng.normal(size=(T, 1, A, D)).astype(np.float32)
+    active = rng.random((T, 1, A)) < p_active
+    # A life starts where a slot turns live, and may start anew in a live slot.
+    before = np.concatenate([np.ones((1, 1, A), bool), active[:-1]])
+    start = active & (~before | (rng.random((T, 1, A)) < p_start))
+    carried = rng.normal(size=(1, A, H)).astype(np.float32)
+    _, states = jax.device_get(run(carried, obs, start, active))
+
+    _, from_zero = jax.device_get(run(np.zeros_like(carried), obs, start, active))
+    step = jax.jit(lambda h, o, s, a: MEMORY.apply(MEMORY_PARAMS, h, o, s, a)[0])
+    for a in range(A):
+        h, began = carried[:, a : a + 1], False
+        for t in range(T):
+            if not active[t, 0, a]:
+                h, began = np.zeros((1, 1, H), np.float32), True
+                np.testing.assert_array_equal(states[t, 0, a], 0.0)
+                continue
+            fresh = bool(start[t, 0, a])
+            if fresh:
+                h, began = np.zeros((1, 1, H), np.float32), True
+            # The reference never resets: it is given the life's own first state.
+            h = step(h, obs[t, :, a : a + 1], np.zeros((1, 1), bool), np.ones((1, 1), bool))
+            np.testing.assert_allclose(states[t, 0, a], np.asarray(h)[0, 0], rtol=1e-5, atol=1e-6)
+            if not began:  # a life older than the segment: it goes on from the carried state
+                assert not np.allclose(states[t, 0, a], from_zero[t, 0, a])
+
+
+RECURRENT = TrainConfig(
+    env="baton_pass",
+    memory="gru",
+    prng_impl="threefry2x32",
+    **{**TINY, "num_envs": 4, "num_steps": 48, "num_minibatches": 2},
+)
+
+
+@pytest.fixture(scope="module")
+def baton_pass():
+    trainer = make_trainer(RECURRENT)
+    rs = jax.jit(trainer.init)(jax.random.key(3), RECURRENT.hparams())
+    return trainer, rs, jax.jit(trainer.rollout)
+
+
+def test_the_rollouts_memories_restart_at_every_spawn_on_baton_pass(baton_pass):
+    """The acting policy's log-probabilities over a rollout from reset equal those
+    of an actor whose memory starts from zero at each agent's spawn and never
+    resets, for every live (step, env, slot), over episode resets and agents
+    spawned mid-episode. (A new life in a slot live the step before, rare in random
+    play, is the ``start`` of a live slot in the property test above; the task's
+    ``spawned`` marks it, tests/test_baton_pass.py.)"""
+    trainer, rs, rollout = baton_pass
+    _, traj, _ = rollout(rs)
+    T, B, A = traj.active.shape
+
+    def from_spawn(s):  # every life treated as begun at step s, run on without resets
+        never = jnp.zeros((T, B, A), bool)
+        start = never.at[s].set(True)
+        run_on = jnp.ones((T, B, A), bool)
+        h = trainer.actor.initial((B, A))
+
+        def step(h, x):
+            return trainer.actor.apply(rs.params["actor"], h, *x)
+
+        _, logits = jax.lax.scan(step, h, (traj.obs, traj.action_mask, start, run_on))
+        return log_prob_and_entropy(logits, traj.action)[0]
+
+    reference = jax.device_get(jax.jit(jax.vmap(from_spawn))(jnp.arange(T)))  # [S, T, B, A]
+    spawned, active = np.asarray(traj.spawned), np.asarray(traj.active)
+    last_spawn = np.maximum.accumulate(np.where(spawned, np.arange(T)[:, None, None], -1), axis=0)
+    live = active & (last_spawn >= 0)
+    assert live.sum() == active.sum()  # every life of a rollout from reset began in it
+    t, b, a = np.nonzero(live)
+    want = reference[last_spawn[t, b, a], t, b, a]
+    np.testing.assert_allclose(np.asarray(traj.log_prob)[t, b, a], want, rtol=1e-5, atol=1e-5)
+    done = np.asarray(traj.done)
+    assert done.sum() > 0 and (spawned[1:] & ~done[:-1, :, None]).sum() > 0
+
+
+def test_the_update_replays_the_rollouts_log_probs_and_values(baton_pass):
+    """Re-run from the segment's first states with the acting parameters, the
+    update's recurrences give the rollout's log-probabilities, and the critic on
+    the replayed features its values and baselines (on a second segment, so that
+    the first states are not zero)."""
+    trainer, rs, rollout = baton_pass
+    rs, _, _ = rollout(rs)
+    assert float(jnp.abs(rs.hidden["actor"]).max()) > 0 and float(jnp.abs(rs.hidden["critic"]).max()) > 0
+    _, traj, _ = rollout(rs)
+    logits, features = jax.jit(trainer.replay)(rs.params, traj, rs.hidden)
+    log_prob = jnp.where(traj.active, log_prob_and_entropy(logits, traj.action)[0], 0.0)
+    np.testing.assert_allclose(log_prob, traj.log_prob, rtol=1e-5, atol=1e-5)
+    value, baseline = algos.mapoca.critic_of(trainer.env, RECURRENT).apply(
+        rs.params["critic"], features, traj.action, traj.active
+    )
+    np.testing.assert_allclose(value, traj.critic["value"], rtol=1e-5, atol=1e-5)
+    live = np.asarray(traj.active)
+    np.testing.assert_allclose(
+        np.asarray(baseline)[live], np.asarray(traj.critic["baseline"])[live], rtol=1e-5, atol=1e-5
+    )
+
+
+@pytest.mark.parametrize(
+    "fields, message",
+    [
+        ({"memory": "lstm"}, "unknown memory 'lstm'; choose one of: none, gru"),
+        ({"memory": "gru", "num_envs": 6, "num_minibatches": 4, "num_steps": 8}, "whole environments"),
+    ],
+)
+def test_bad_memory_settings_are_one_line_errors(fields, message):
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**fields).validate()
+
+
+def test_a_config_written_before_memory_existed_reads_as_none():
+    raw = {k: v for k, v in TrainConfig().__dict__.items() if k != "memory"}
+    raw["env_kwargs"] = {}
+    assert config_from_dict(raw).memory == "none"
