@@ -32,7 +32,7 @@ def test_rollout_critic_outputs_equal_the_critic_on_each_step(algo):
     trainer = make_trainer(TrainConfig(algo=algo, **TINY))
     state = trainer.init(jax.random.PRNGKey(5), trainer.config.hparams())
     _, traj, _ = jax.jit(trainer.rollout)(state)
-    _, (steps, next_obs, policy, _) = jax.lax.scan(trainer.rollout_step, state, None, length=16)
+    _, (steps, next_obs, policy, *_) = jax.lax.scan(trainer.rollout_step, state, None, length=16)
     per_step = jax.jit(trainer.algo.rollout)
     params = state.params["critic"]
     for t in (0, 7, 15):
