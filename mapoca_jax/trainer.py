@@ -38,7 +38,7 @@ from mapoca_jax.algos.losses import (
     sample_categorical,
 )
 from mapoca_jax.config import HParams, TrainConfig
-from mapoca_jax.networks import Actor, Memory, RecurrentActor, run_actor, run_memory
+from mapoca_jax.networks import Actor, Memory, RecurrentActor, gru_scan
 from mapoca_jax.rollout import live_actions
 
 
@@ -266,11 +266,22 @@ def make_trainer(config: TrainConfig) -> Trainer:
         ``[B, A, H]``, the states the rollout started from): the actor's logits
         ``[T, B, A, U]`` and the critic memory's features ``[T, B, A, H]``.
         Gradients flow through the whole segment and stop at its first state
-        (truncated back-propagation through ``num_steps`` steps)."""
-        life = (traj.spawned, traj.active)
-        _, logits = run_actor(actor, params["actor"], hidden["actor"], traj.obs, traj.action_mask, *life)
-        _, features = run_memory(critic_memory, params["critic_memory"], hidden["critic"], traj.obs, *life)
-        return logits, features
+        (truncated back-propagation through ``num_steps`` steps). The two
+        memories, of one shape, run in one scan (``networks.gru_scan``)."""
+        pa, pc = params["actor"], params["critic_memory"]
+        weights = (
+            actor.apply(pa, method="memory_weights"),
+            critic_memory.apply(pc, method="recurrent_weights"),
+        )
+        gates = (
+            actor.apply(pa, traj.obs, method="memory_inputs"),
+            critic_memory.apply(pc, traj.obs, method="gate_inputs"),
+        )
+        stack = lambda *xs: jnp.stack(xs)
+        carry = stack(hidden["actor"], hidden["critic"])
+        weights, gates = jax.tree.map(stack, *weights), stack(*gates)
+        _, (states, features) = gru_scan(weights, carry, gates, traj.spawned, traj.active)
+        return actor.apply(pa, states, traj.action_mask, method="logits"), features
 
     def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
         """The loss on a minibatch of env-steps ``[M, ...]``."""

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from mapoca_jax import algos
 from mapoca_jax.algos.losses import log_prob_and_entropy
 from mapoca_jax.config import TrainConfig, config_from_dict
-from mapoca_jax.networks import Memory, run_memory
+from mapoca_jax.networks import Memory
 from mapoca_jax.trainer import make_trainer
 
 H, D = 8, 5
@@ -21,7 +21,7 @@ MEMORY = Memory(hidden=H)
 MEMORY_PARAMS = MEMORY.init(
     jax.random.key(0), jnp.zeros((1, H)), jnp.zeros((1, D)), jnp.ones((1,), bool), jnp.ones((1,), bool)
 )
-run = jax.jit(lambda h, obs, start, active: run_memory(MEMORY, MEMORY_PARAMS, h, obs, start, active))
+run = jax.jit(lambda *inputs: MEMORY.apply(MEMORY_PARAMS, *inputs, method="sequence"))
 
 
 @settings(max_examples=15, deadline=None)
