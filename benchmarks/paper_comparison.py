@@ -1,7 +1,8 @@
 """The paper's comparison: every algorithm on every task, several seeds each.
 
     python benchmarks/paper_comparison.py [--envs E ...] [--algos A ...] [--seeds 5]
-        [--steps ENV=N ...] [--jobs 2] [--out docs/paper_comparison] [--report]
+        [--variants none frame_stack3 gru] [--steps ENV=N ...] [--jobs 2]
+        [--out docs/paper_comparison] [--report]
 
 Every (task, algorithm, seed) is one ordinary training run, ``python -m
 mapoca_jax.train --env ENV --algo ALGO --seed S --total-steps N`` with the default
@@ -14,6 +15,11 @@ names them, so that two comparisons can share a machine), which
 on a 2-core machine beats one run on both cores (small batches gain little from a
 second thread). The order is task by task, seed by seed, so that a partial
 comparison has balanced seeds across algorithms.
+
+``--variants`` adds the memory variants of each algorithm (``none``: the default
+run): ``frame_stack3`` (``--env-kw frame_stack=3``, the paper's 3 stacked frames)
+and ``gru`` (``--memory gru``), recorded as ``ALGO+VARIANT`` (e.g. ``mapoca+gru``)
+and shown in the same tables.
 
 A finished run is recorded in ``--out/ENV/ALGO-sS.csv`` (its ``metrics.csv``) and
 ``ALGO-sS.json`` (config, compile and train seconds, env-steps/s, machine), the
@@ -63,6 +69,9 @@ BUDGETS = {
     "simple_spread": 100_000,
     "dungeon_escape": 600_000,
 }
+# Memory variants of a run (``--variants``): the flags they add.
+VARIANTS = {"frame_stack3": ["--env-kw", "frame_stack=3"], "gru": ["--memory", "gru"]}
+VARIANT_LABELS = {"frame_stack3": "3 stacked frames", "gru": "GRU"}
 LABELS = {
     "mapoca": "MA-POCA",
     "mapoca_absorbing": "MA-POCA (absorbing)",
@@ -126,16 +135,25 @@ def recorded(out: str, env: str, algo: str, seed: int) -> bool:
     return os.path.exists(base + ".csv") and os.path.exists(base + ".json")
 
 
+def label(algo: str) -> str:
+    """The table's name of ``ALGO`` or ``ALGO+VARIANT``."""
+    base, _, variant = algo.partition("+")
+    name = LABELS.get(base, base)
+    return f"{name} + {VARIANT_LABELS[variant]}" if variant else name
+
+
 def start_run(env: str, algo: str, seed: int, steps: int, runs: str, core: int | None) -> tuple:
-    """Start (or resume) one training run in a child process: ``(process, run folder, log)``."""
+    """Start (or resume) one training run in a child process: ``(process, run folder, log)``;
+    ``algo`` may name a variant (``ALGO+VARIANT``)."""
     folder = os.path.join(runs, env, f"{algo}-s{seed}")
+    base, _, variant = algo.partition("+")
     common = ["--quiet", "--compile-cache", "off"]
     if os.path.isdir(os.path.join(folder, "checkpoints")) and os.listdir(os.path.join(folder, "checkpoints")):
         args = ["--resume", folder, "--total-steps", str(steps), *common]
     else:
         shutil.rmtree(folder, ignore_errors=True)  # a run killed before its first checkpoint
-        args = ["--env", env, "--algo", algo, "--seed", str(seed), "--total-steps", str(steps)]
-        args += ["--out", folder, *common]
+        args = ["--env", env, "--algo", base, "--seed", str(seed), "--total-steps", str(steps)]
+        args += [*VARIANTS.get(variant, []), "--out", folder, *common]
     command = [sys.executable, "-m", "mapoca_jax.train", *args]
     if core is not None and shutil.which("taskset"):
         command = ["taskset", "-c", str(core), *command]
@@ -255,7 +273,7 @@ def _row(env: str, algo: str, s: dict) -> str:
         reach = ""
     train = s["train_seconds"]
     return (
-        f"| {LABELS.get(algo, algo)} (`{algo}`) | {s['seeds']} | {_fmt(*s['return'], 3)} | "
+        f"| {label(algo)} (`{algo}`) | {s['seeds']} | {_fmt(*s['return'], 3)} | "
         f"{lo:.3f} to {hi:.3f} | {success} | {measure}{reach}{s['env_steps'] / 1e3:,.0f}k | "
         f"{_minutes(min(train))}-{_minutes(max(train))} | "
         f"{min(s['compile_seconds']):.0f}-{max(s['compile_seconds']):.0f} s |"
@@ -320,7 +338,7 @@ def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str |
     warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
     warnings.filterwarnings("ignore", "Degrees of freedom", RuntimeWarning)
     fig, axes = plt.subplots(1, len(keys), figsize=(5.5 * len(keys), 4), squeeze=False)
-    colours = {a: f"C{i}" for i, a in enumerate(ALGOS)}
+    colours = {a: f"C{i}" for i, a in enumerate(shown(ALGOS))}
     for ax, key in zip(axes[0], keys, strict=True):
         for algo, runs in cells:
             curves = [r for _, r in runs.values()]
@@ -333,7 +351,7 @@ def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str |
             if key == "success_rate":  # a rate: its band stays in [0, 1]
                 low, high = np.clip(low, 0.0, 1.0), np.clip(high, 0.0, 1.0)
             colour = colours.get(algo)
-            ax.plot(x, mean, color=colour, label=f"{LABELS.get(algo, algo)} (n={len(curves)})")
+            ax.plot(x, mean, color=colour, label=f"{label(algo)} (n={len(curves)})")
             if len(curves) > 1:
                 ax.fill_between(x, low, high, color=colour, alpha=0.2, linewidth=0)
         if env in REFERENCE and REFERENCE[env][0] == key:
@@ -353,6 +371,11 @@ def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str |
 
 
 # -- the command line ---------------------------------------------------------------------
+def shown(algos: Sequence[str]) -> list[str]:
+    """The rows of the tables: every algorithm, then its memory variants."""
+    return [a if v == "none" else f"{a}+{v}" for a in algos for v in ("none", *VARIANTS)]
+
+
 def _parse_steps(items: Sequence[str], envs: Sequence[str]) -> dict[str, int]:
     budgets = dict(BUDGETS)
     for item in items:
@@ -424,6 +447,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=algo_registry.names())
     parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1")
     parser.add_argument(
+        "--variants", nargs="+", default=["none"], choices=["none", *VARIANTS], help="memory variants to run"
+    )
+    parser.add_argument(
         "--steps", nargs="*", default=[], metavar="ENV=N", help=f"per-seed budgets (default {BUDGETS})"
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs at a time, one per core")
@@ -441,9 +467,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as err:
         parser.error(str(err))
     envs = list(dict.fromkeys(args.envs))
-    algos = list(dict.fromkeys(args.algos))
+    algos = [a if v == "none" else f"{a}+{v}" for a in dict.fromkeys(args.algos) for v in args.variants]
     shown_envs = list(dict.fromkeys([*ENVS, *envs]))
-    shown_algos = list(dict.fromkeys([*ALGOS, *algos]))
+    shown_algos = shown(list(dict.fromkeys([*ALGOS, *args.algos])))
     os.makedirs(args.out, exist_ok=True)
 
     def report(env: str) -> None:
