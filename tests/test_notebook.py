@@ -13,6 +13,7 @@ import nbformat
 
 NOTEBOOK = os.path.join(os.path.dirname(__file__), "..", "notebooks", "coma_vs_mapoca.ipynb")
 TINY = {
+    "RECORDED": None,  # train, rather than read the recorded comparison
     "BUDGET_SCALE": 0.001,
     "BUDGETS": {"dungeon_escape": 2_000_000},  # x 0.001: 16 updates of 8 x 16 steps
     "SEEDS": (0, 1),
@@ -48,7 +49,7 @@ def test_notebook_runs_headless_at_a_tiny_budget(tmp_path):
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     for algo in ("mapoca", "ippo"):
-        assert f"dungeon_escape  {algo}" in text, text
+        assert f"dungeon_escape      {algo}" in text, text
     assert any("image/png" in o.get("data", {}) for o in outputs), "no figure"
     tables = [o["data"]["text/markdown"] for o in outputs if "text/markdown" in o.get("data", {})]
     assert len(tables) == 1 and tables[0].count("| dungeon_escape |") == 2, tables
