@@ -306,9 +306,10 @@ class RecurrentActor(nn.Module):
 
     ``(carry [..., A, H], obs [..., A, D], action_mask [..., A, U], start [..., A],
     active [..., A]) -> (carry, logits [..., A, U])``, one step of every agent's
-    recurrence (see :class:`Memory`) then the actor's MLP on its state.
-    :meth:`sequence` runs it over a segment ``[T, ...]``: the recurrence in a scan,
-    the MLP on all ``T`` states at once."""
+    recurrence (see :class:`Memory`) then the actor's MLP on its state. Over a
+    segment the trainer runs the recurrence alone (:func:`gru_scan`, from
+    :meth:`memory_inputs` and :meth:`memory_weights`), then :meth:`logits` on all
+    ``T`` states at once."""
 
     num_actions: int
     hidden: int = 64
@@ -328,19 +329,6 @@ class RecurrentActor(nn.Module):
         active: jax.Array,
     ) -> tuple[jax.Array, jax.Array]:
         carry, x = self.memory(carry, obs, start, active)
-        return carry, self.head(x, action_mask)
-
-    def sequence(
-        self,
-        carry: jax.Array,
-        obs: jax.Array,
-        action_mask: jax.Array,
-        start: jax.Array,
-        active: jax.Array,
-    ) -> tuple[jax.Array, jax.Array]:
-        """Over a segment from ``carry [B, A, H]`` (``obs [T, B, A, D]``, ...) ->
-        (final carry, logits ``[T, B, A, U]``)."""
-        carry, x = self.memory.sequence(carry, obs, start, active)
         return carry, self.head(x, action_mask)
 
     def memory_inputs(self, obs: jax.Array) -> jax.Array:
