@@ -34,6 +34,9 @@ FORMAT = 2
 # can go on from its last good checkpoint with other values. None changes a shape.
 HOST_FIELDS = ("total_steps", "log_every", "checkpoint_every", "keep_checkpoints", "devices")
 MAY_CHANGE = (*HOST_FIELDS, *HPARAM_NAMES)
+# RunnerState fields added after checkpoints were first written (each empty in a
+# run that does not use it): an older checkpoint restores without them.
+ADDED_STATE_FIELDS = ("hidden",)
 
 
 class CheckpointError(ValueError):
@@ -125,6 +128,27 @@ class Checkpointer:
             raise WriteError(f"the checkpoint {self.path(step)}", err) from None
         return self.path(step)
 
+    def _restore(self, step: int, abstract: Any) -> Any:
+        """The ``storable`` state at ``step`` in the shape of ``abstract``. A
+        checkpoint written before a field of ``ADDED_STATE_FIELDS`` existed is read
+        without it, where it holds nothing here."""
+        ocp = _ocp()
+        restore = lambda target: (
+            self._mngr().restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(target))).state
+        )
+        try:
+            return restore(abstract)
+        except Exception:
+            empty = _fields_added_later(abstract)
+            if not empty:
+                raise
+            fields = {f: getattr(abstract, f) for f in abstract.__dataclass_fields__ if f not in empty}
+            try:
+                older = restore(fields)
+            except Exception:
+                return restore(abstract)  # the first error is the one to report
+            return abstract.replace(**older, **empty)
+
     def restore(self, template: Any, config: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
         """The state saved at ``step`` (default: the latest) in the shape of
         ``template`` (a ``RunnerState`` of arrays or ``ShapeDtypeStruct``), after
@@ -146,12 +170,9 @@ class Checkpointer:
             raise CheckpointError(f"checkpoint {where} is not a mapoca-jax checkpoint of format {FORMAT}")
         _check_config({**ADDED_LATER, **meta["config"]}, config_dict(config), where)
 
-        ocp = _ocp()
         abstract = jax.eval_shape(storable, template)
         try:
-            restored = self._mngr().restore(
-                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract))
-            )
+            restored = self._restore(step, abstract)
         except Exception as err:  # orbax/tensorstore raise many kinds; all mean "unusable"
             reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
             older = [s for s in steps if s < step]
@@ -161,9 +182,17 @@ class Checkpointer:
                 else ""
             )
             raise CheckpointError(f"checkpoint {where} is unreadable: {reason[:300]}{hint}") from None
-        state = restored.state
+        state = restored
         impl = config.prng_impl
         return state.replace(key=jax.random.wrap_key_data(state.key, impl=impl)), meta
+
+
+def _fields_added_later(state: Any) -> dict[str, Any]:
+    """The ``RunnerState`` fields that a checkpoint written before they existed
+    lacks, when they hold nothing in ``state`` (``hidden`` without memory)."""
+    return {
+        name: getattr(state, name) for name in ADDED_STATE_FIELDS if not jax.tree.leaves(getattr(state, name))
+    }
 
 
 def _check_config(saved: dict[str, Any], current: dict[str, Any], where: str) -> None:

@@ -273,6 +273,39 @@ def test_resume_of_a_metrics_csv_without_a_newer_column(run_dir, tmp_path):
     assert json.loads((run / "summary.json").read_text())["env_steps"] == 3072
 
 
+def test_a_checkpoint_written_before_the_recurrent_state_existed_restores(tmp_path):
+    """Checkpoints of earlier versions have no ``hidden`` field in their state; a
+    run without memory (whose ``hidden`` is empty) restores them as they are."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    from mapoca_jax import checkpoint
+    from mapoca_jax.trainer import make_trainer
+
+    config = TrainConfig(**FAST)
+    state = jax.jit(make_trainer(config).init)(jax.random.key(0), config.hparams())
+    stored = checkpoint.storable(state)
+    old = {f: getattr(stored, f) for f in stored.__dataclass_fields__ if f != "hidden"}
+    ckpt = checkpoint.Checkpointer(str(tmp_path / "checkpoints"))
+    ckpt.save(state, config)  # the current format, for its meta; then an old one beside it
+    meta = json.loads((tmp_path / "checkpoints" / "0" / "meta" / "metadata").read_text())
+    args = ocp.args.Composite(state=ocp.args.StandardSave(old), meta=ocp.args.JsonSave({**meta, "update": 1}))
+    ckpt._mngr().save(1, args=args, force=True)
+    ckpt._mngr().wait_until_finished()
+    restored, _ = ckpt.restore(state, config, step=1)
+    ckpt.close()
+    same = jax.tree.map(
+        lambda a, b: (
+            bool((jax.random.key_data(a) == jax.random.key_data(b)).all())
+            if jax.dtypes.issubdtype(a.dtype, jax.dtypes.prng_key)
+            else bool((a == b).all())
+        ),
+        restored,
+        state,
+    )
+    assert all(jax.tree.leaves(same)) and restored.hidden == {}
+
+
 # -- SIGTERM --------------------------------------------------------------------------
 def test_sigterm_saves_and_the_resumed_run_is_bitwise_the_uninterrupted_one(run_dir, tmp_path, monkeypatch):
     """What a scheduler sends before it kills: the chunk finishes, a checkpoint is
