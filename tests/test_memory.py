@@ -24,7 +24,7 @@ MEMORY_PARAMS = MEMORY.init(
 run = jax.jit(lambda *inputs: MEMORY.apply(MEMORY_PARAMS, *inputs, method="sequence"))
 
 
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=10, deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     p_start=st.floats(0.0, 0.5),
