@@ -3,6 +3,7 @@
     python benchmarks/smax.py                                   # 3m, 3 algos x 3 seeds
     python benchmarks/smax.py --maps 3m 2s3z --total-steps 1000000 --out docs/smax
     python benchmarks/smax.py --env-throughput                  # adapter vs raw JaxMARL only
+    python benchmarks/smax.py --maps 3m 2s3z --algos mappo mapoca --memory gru --out docs/smax-gru
 
 The environment is ``jaxmarl:HeuristicEnemySMAX`` (``--env``): the ally units are
 the agents, the enemies follow JaxMARL's scripted heuristic, as in JaxMARL's own
@@ -170,6 +171,7 @@ def train_map(args: argparse.Namespace, scenario: str, algo: str) -> tuple[list[
         num_envs=args.num_envs,
         num_steps=args.num_steps,
         log_every=args.log_every,
+        memory=args.memory,
     )
     config.validate()
     t0 = time.perf_counter()
@@ -225,6 +227,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--num-steps", type=int, default=64)
     p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--memory", default="none", choices=["none", "gru"], help="--memory of every run")
     p.add_argument("--out", default="docs/smax")
     p.add_argument("--env-throughput", action="store_true", help="only time the adapter against JaxMARL")
     p.add_argument("--throughput-envs", type=int, default=64)
