@@ -338,7 +338,8 @@ def plot_env(out: str, env: str, algos: Sequence[str], smooth: int = 5) -> str |
     warnings.filterwarnings("ignore", "Mean of empty slice", RuntimeWarning)
     warnings.filterwarnings("ignore", "Degrees of freedom", RuntimeWarning)
     fig, axes = plt.subplots(1, len(keys), figsize=(5.5 * len(keys), 4), squeeze=False)
-    colours = {a: f"C{i}" for i, a in enumerate(shown(ALGOS))}
+    variants = [a for a in shown(ALGOS) if "+" in a]  # after the algorithms' own colours
+    colours = {a: f"C{i}" for i, a in enumerate([*ALGOS, *variants])}
     for ax, key in zip(axes[0], keys, strict=True):
         for algo, runs in cells:
             curves = [r for _, r in runs.values()]
