@@ -138,15 +138,15 @@ class Checkpointer:
         )
         try:
             return restore(abstract)
-        except Exception:
+        except Exception as err:
             empty = _fields_added_later(abstract)
-            if not empty:
+            if not empty or "tree structures do not match" not in str(err):
                 raise
             fields = {f: getattr(abstract, f) for f in abstract.__dataclass_fields__ if f not in empty}
             try:
                 older = restore(fields)
             except Exception:
-                return restore(abstract)  # the first error is the one to report
+                raise err from None  # the first error is the one to report
             return abstract.replace(**older, **empty)
 
     def restore(self, template: Any, config: Any, step: int | None = None) -> tuple[Any, dict[str, Any]]:
