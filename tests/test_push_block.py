@@ -28,13 +28,15 @@ def jitted(env, name):
 
 
 def state_of(env, agents, blocks, alive=None, time=0):
-    """A hand-made state: agent cells ``[A, 2]``, block cells ``[K, 2]``."""
+    """A hand-made state: agent cells ``[A, 2]``, block cells ``[K, 2]``, blocks at rest."""
     K = env.num_blocks
     return PushBlockState(
         agent_pos=jnp.asarray(agents, jnp.int32),
         block_pos=jnp.asarray(blocks, jnp.int32),
         block_alive=jnp.ones((K,), bool) if alive is None else jnp.asarray(alive, bool),
         time=jnp.asarray(time, jnp.int32),
+        push_dir=jnp.zeros((K,), jnp.int32),
+        momentum=jnp.zeros((K,), jnp.int32),
     )
 
 
@@ -63,8 +65,13 @@ def test_defaults_and_registry():
 @pytest.mark.parametrize(
     "overrides",
     [
-        {"num_agents": 2},  # very large blocks need 3
-        {"num_agents": 1, "num_very_large": 0},  # large blocks need 2
+        {"num_agents": 1},  # very large blocks need 2
+        {"num_agents": 2, "push": "together"},  # ... 3 pushing at once
+        {"num_agents": 1, "num_very_large": 0, "push": "together"},  # large blocks 2 at once
+        {"push": "physics"},
+        {"far_margin": 0},
+        {"far_margin": 5},
+        {"size": 5, "far_margin": 2},  # 6 blocks, 3 spawn cells
         {"num_small": 0, "num_large": 0, "num_very_large": 0},
         {"size": 4},
         {"num_small": 20},  # more blocks than spawn cells
@@ -198,6 +205,7 @@ def test_random_play_configs(seed, size, extra_agents, counts, max_steps):
         num_very_large=very_large,
         size=size,
         max_steps=max_steps,
+        far_margin=1 if size == 5 else 2,  # 6 blocks fit size 5 only with margin 1
     )
     _check_random_play(env, seed, n_envs=4, n_steps=60)
 
@@ -215,7 +223,7 @@ def test_reset_positions(seed):
     states, ts = _resets(env)(jax.random.PRNGKey(seed))
     ap, bp = np.asarray(states.agent_pos), np.asarray(states.block_pos)
     assert np.all(np.asarray(states.block_alive)) and np.all(np.asarray(states.time) == 0)
-    assert np.all((bp[..., 0] >= 1) & (bp[..., 0] <= S - 2) & (bp[..., 1] >= 1) & (bp[..., 1] <= S - 3))
+    assert np.all((bp[..., 0] >= 1) & (bp[..., 0] <= S - 2) & (bp[..., 1] >= 2) & (bp[..., 1] <= S - 3))
     assert np.all((ap >= 0) & (ap < S)) and np.all(ap[..., 1] <= S - 2)
     cells = np.concatenate([ap, bp], axis=1)  # [N, A + K, 2]
     codes = cells[..., 0] * S + cells[..., 1]
@@ -245,6 +253,10 @@ def test_small_block_moves_with_one_pusher():
     s = state_of(env, [[4, 2]] + FAR, [[3, 3]])
     tr = step(env, s, [UP, NOOP, NOOP])
     assert tr.state.block_pos.tolist() == [[3, 3]] and tr.state.agent_pos[0].tolist() == [4, 3]
+    env = one_block(1, push="together")
+    s = state_of(env, [[4, 2]] + FAR, [[3, 3]])
+    tr = step(env, s, [UP, NOOP, NOOP])
+    assert tr.state.block_pos.tolist() == [[3, 3]] and tr.state.agent_pos[0].tolist() == [4, 3]
     s = state_of(env, [[3, 2]] + FAR, [[3, 3]])
     assert step(env, s, [DOWN, NOOP, NOOP]).state.block_pos.tolist() == [[3, 3]]
     # an agent walking into a block it cannot move stays where it is
@@ -253,8 +265,8 @@ def test_small_block_moves_with_one_pusher():
     assert tr.state.agent_pos[0].tolist() == [2, 2]
 
 
-def test_large_block_needs_two_pushing_together():
-    env = one_block(2)
+def test_together_rule_large_block_needs_two_at_once():
+    env = one_block(2, push="together")
     alone = state_of(env, [[3, 2]] + FAR, [[3, 3]])
     tr = step(env, alone, [UP, NOOP, NOOP])
     assert tr.state.block_pos.tolist() == [[3, 3]] and tr.state.agent_pos[0].tolist() == [3, 2]
@@ -272,13 +284,13 @@ def test_large_block_needs_two_pushing_together():
     assert step(env, crossed, [UP, UP, RIGHT]).state.block_pos.tolist() == [[3, 4]]  # 2 beat 1
     crossed = state_of(env, [[3, 2], [2, 3], [2, 4]], [[3, 3]])
     assert step(env, crossed, [UP, RIGHT, RIGHT]).state.block_pos.tolist() == [[4, 3]]  # 2 beat 1
-    env4 = one_block(2, num_agents=4)
+    env4 = one_block(2, num_agents=4, push="together")
     tie = state_of(env4, [[3, 2], [4, 2], [2, 3], [2, 4]], [[3, 3]])
     assert step(env4, tie, [UP, UP, RIGHT, RIGHT]).state.block_pos.tolist() == [[3, 3]]  # 2 vs 2
 
 
-def test_very_large_block_needs_three():
-    env = one_block(3)
+def test_together_rule_very_large_block_needs_three():
+    env = one_block(3, push="together")
     two = state_of(env, [[3, 2], [2, 2], [6, 0]], [[3, 3]])
     assert step(env, two, [UP, UP, NOOP]).state.block_pos.tolist() == [[3, 3]]
     three = state_of(env, [[3, 2], [2, 2], [4, 2]], [[3, 3]])
@@ -289,6 +301,72 @@ def test_very_large_block_needs_three():
     # sideways: the column behind it
     three = state_of(env, [[2, 3], [2, 2], [2, 4]], [[3, 3]])
     assert step(env, three, [RIGHT, RIGHT, RIGHT]).state.block_pos.tolist() == [[4, 3]]
+
+
+def pushes(env, state, actions, n):
+    """``n`` steps of the same actions -> the block cells after each ``[n][K][2]``."""
+    cells = []
+    for _ in range(n):
+        state = step(env, state, actions).state
+        cells.append(state.block_pos.tolist())
+    return cells, state
+
+
+def test_momentum_one_agent_moves_a_large_block_every_second_step():
+    env = one_block(2)
+    cells, s = pushes(env, state_of(env, [[3, 0]] + FAR, [[3, 1]]), [UP, NOOP, NOOP], 4)
+    assert cells == [[[3, 1]], [[3, 2]], [[3, 2]], [[3, 3]]]
+    assert s.agent_pos[0].tolist() == [3, 2]  # it followed, a cell behind
+    # two agents: a cell every step
+    cells, _ = pushes(env, state_of(env, [[3, 0], [4, 0], [6, 6]], [[3, 1]]), [UP, UP, NOOP], 3)
+    assert cells == [[[3, 2]], [[3, 3]], [[3, 4]]]
+
+
+def test_momentum_very_large_block_needs_two_and_moves_faster_with_three():
+    env = one_block(3)
+    cells, _ = pushes(env, state_of(env, [[3, 0], [0, 6], [6, 6]], [[3, 1]]), [UP, NOOP, NOOP], 6)
+    assert cells == [[[3, 1]]] * 6  # one agent alone: friction wins
+    two = state_of(env, [[3, 0], [2, 0], [6, 6]], [[3, 1]])
+    cells, s = pushes(env, two, [UP, UP, NOOP], 6)  # momentum 2, 4-3=1, 3-3=0, 2, ...
+    assert [c[0][1] for c in cells] == [1, 2, 3, 3, 4, 5]
+    assert s.agent_pos[:2].tolist() == [[3, 4], [2, 4]]  # the shoulder waited with it
+    three = state_of(env, [[3, 0], [2, 0], [4, 0]], [[3, 1]])
+    cells, _ = pushes(env, three, [UP, UP, UP], 3)
+    assert [c[0][1] for c in cells] == [2, 3, 4]
+
+
+def test_momentum_is_lost_when_the_push_stops_turns_or_is_blocked():
+    env = one_block(2)
+    s = state_of(env, [[3, 0]] + FAR, [[3, 1]])
+    s = step(env, s, [UP, NOOP, NOOP]).state
+    assert s.momentum.tolist() == [1] and s.push_dir.tolist() == [UP]
+    paused = step(env, s, [NOOP, NOOP, NOOP]).state
+    assert paused.momentum.tolist() == [0] and paused.push_dir.tolist() == [0]
+    assert step(env, paused, [UP, NOOP, NOOP]).state.block_pos.tolist() == [[3, 1]]  # starts again
+    # a push from another side starts from zero: the block does not move
+    s2 = s.replace(agent_pos=jnp.asarray([[2, 1]] + FAR, jnp.int32))
+    tr = step(env, s2, [RIGHT, NOOP, NOOP])
+    assert tr.state.block_pos.tolist() == [[3, 1]] and tr.state.momentum.tolist() == [1]
+    assert tr.state.push_dir.tolist() == [RIGHT]
+    # pushed into an agent: it stays at rest however long the push goes on
+    blocked = state_of(env, [[3, 0], [3, 2], [6, 6]], [[3, 1]])
+    cells, s3 = pushes(env, blocked, [UP, NOOP, NOOP], 1)
+    assert s3.momentum.tolist() == [1]
+    cells, s3 = pushes(env, s3, [UP, NOOP, NOOP], 1)  # reaches 2 against the agent: stopped
+    assert cells == [[[3, 1]]] and s3.momentum.tolist() == [0] and s3.push_dir.tolist() == [0]
+    cells, s3 = pushes(env, s3, [UP, NOOP, NOOP], 4)
+    assert cells == [[[3, 1]]] * 4 and s3.momentum.tolist() == [0]
+    # a lone shoulder pusher, with nobody right behind, walks on past
+    shoulder = state_of(env, [[4, 0]] + FAR, [[3, 1]])
+    tr = step(env, shoulder, [UP, NOOP, NOOP])
+    assert tr.state.agent_pos[0].tolist() == [4, 1] and tr.state.momentum.tolist() == [0]
+
+
+def test_momentum_small_block_keeps_no_surplus():
+    env = one_block(1)
+    s = state_of(env, [[3, 0], [2, 0], [4, 0]], [[3, 1]])
+    cells, s = pushes(env, s, [UP, UP, UP], 2)
+    assert cells == [[[3, 2]], [[3, 3]]] and s.momentum.tolist() == [0]
 
 
 def test_blocked_pushes():

@@ -8,8 +8,10 @@ together, and every step costs the group a little.
 Arena
     A ``size x size`` grid (default 7), walls all round (outside the grid). The goal
     zone is the top row ``y = size - 1``. Blocks spawn at distinct random cells of
-    the interior ``1 <= x <= size - 2``, ``1 <= y <= size - 3`` (so no block starts in
-    the goal, next to it, or against a wall); agents spawn at distinct random cells
+    the interior ``1 <= x <= size - 2``, ``far_margin <= y <= size - 3`` (so no block
+    starts in the goal, next to it, or against a wall, and none is one push from the
+    far wall, where a block is lost: the original spawns everything in the middle
+    half of its arena, 6 m or more from every wall); agents spawn at distinct random cells
     of rows ``0 .. size - 2`` that hold no block. Every cell holds at most one thing:
     one agent or one block.
 
@@ -18,20 +20,39 @@ Blocks (each one cell, in this slot order)
     need 2), then ``num_very_large`` very large (value 3, need 3). Defaults 2, 2, 2:
     6 blocks, total value 12.
 
-Pushing together (the precise rule)
+Pushing (the precise rule; ``push="momentum"``, the default)
     Agent ``a`` pushes block ``b`` in direction ``d`` (up, down, left or right) when
     it chooses move ``d`` and stands in the *push row* of ``b`` for ``d``: the cell
     ``b - d`` right behind the block or one of that cell's two neighbours across
-    ``d`` (shoulder to shoulder behind the block). Block ``b`` moves one cell in ``d``
-    when all of these hold:
-      - an agent right behind it (on ``b - d``) pushes it in ``d``;
-      - at least ``need`` agents push it in ``d`` in all;
-      - more agents push it in ``d`` than in any other direction that also has an
-        agent right behind it (a tie cancels);
+    ``d`` (shoulder to shoulder against the block's face). Pushes count only in a
+    direction in which an agent right behind the block (on ``b - d``) pushes. Each
+    step the block is pushed in the direction with the most pushers (a tie cancels),
+    and its *momentum* grows by their number when it was pushed the same way at the
+    step before, else it starts from that number. A block of need ``n`` (1 small,
+    2 large, 3 very large) moves one cell in ``d`` once its momentum reaches ``n``,
+    keeping what is over (at most ``n - 1``), when:
+      - at least 1 agent pushes a small or large block, at least 2 a very large one
+        (one agent alone does not overcome its friction);
       - the cell ``b + d`` is inside the grid and held by no block and no agent at
         the start of the step, and no other block moves into it.
-    A cell holds one agent, so a push row holds at most 3 pushers, and a block
-    against a side wall has only 2 push-row cells for pushes along that wall.
+    A push that is not repeated, or that meets an obstacle, leaves the block at rest
+    (momentum 0). So one agent moves a small block a cell per step and a large block
+    a cell every 2 steps; two agents move a large block every step and a very large
+    one 2 cells in 3 steps; three move a very large block every step. A pusher stays
+    where it is while its block does not move. A cell holds one agent, so a push row
+    holds at most 3 pushers, and a block against a side wall has only 2 push-row
+    cells for pushes along that wall.
+
+    Why momentum: in the original scene blocks are rigid bodies (masses 10, 100
+    and 150 kg; 1, 2 and 3 m wide in a 25 m arena; friction 0.6) and each agent
+    (10 kg) adds a velocity change of 3 m/s every 0.02 s physics step, so pushes add
+    up over time and need not come in the same instant: one agent moves a large
+    block alone, slowly, and a very large block barely or not at all, while two or
+    three move them faster (ML-Agents ``PushBlockCollabAreaGrid.prefab``,
+    ``PushAgentCollab.cs``, ``PushBlockCollab.unity``). ``push="together"`` is the
+    stricter rule of earlier versions: a block moves only at a step at which at
+    least ``n`` agents push it, one of them right behind it, and more than push it
+    any other way; a lone shoulder pusher then walks on past the block.
 
 Rules, in the order applied within one step
     1. Blocks move (above), all at once; a block that enters the goal row scores its
@@ -76,7 +97,8 @@ total value (12); an episode's return in ``[-time_penalty, V - p]``.
 Parameters (``envs.make("push_block", **overrides)``)
     num_agents (3), num_small (2), num_large (2), num_very_large (2), size (7),
     view_radius (3), time_penalty (0.5), max_steps (150; the original's 5000 physics
-    steps, i.e. 1000 decisions in a far larger room).
+    steps, i.e. 1000 decisions in a far larger room), push ("momentum" or
+    "together", above), far_margin (2; 1 in earlier versions).
 
 Episode length
     The paper's reference return is 9 (of the 12 available). At ``max_steps=100``
@@ -87,11 +109,12 @@ Episode length
     ``-time_penalty`` per episode however long the episode).
 
 Reference figures (defaults, ``max_steps=150``; first episode of each of 2048
-vmapped envs): a uniformly random policy returns -0.23 on average (it scores 0.27
+vmapped envs): a uniformly random policy returns -0.20 on average (it scores 0.30
 of the 12 available, none clears the arena); the scripted
-:func:`heuristic_actions` (full state, shortest paths, one push at a time)
-returns 9.9 (10.2 scored) and clears the arena in 76% of episodes (with
-``max_steps=100``: random -0.31, scripted 8.5 and 49%).
+:func:`heuristic_actions` (full state, shortest paths, one push at a time, with
+the whole crew a block needs at once) returns 9.9 and clears the arena in 76% of
+episodes (with ``max_steps=100``: random -0.28, scripted 8.5). With
+``push="together"``: random -0.23, scripted 9.9 (100 steps: -0.31, 8.5).
 """
 
 from __future__ import annotations
@@ -109,6 +132,7 @@ from mapoca_jax.envs.grid import MOVES, wall_distances
 from mapoca_jax.envs.registry import register
 
 UP = 1
+PUSH_RULES = ("momentum", "together")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -121,6 +145,8 @@ class PushBlockParams:
     view_radius: int = 3
     time_penalty: float = 0.5
     max_steps: int = 150
+    push: str = "momentum"
+    far_margin: int = 2
 
     @property
     def num_blocks(self) -> int:
@@ -132,16 +158,22 @@ class PushBlockParams:
             value = getattr(self, name)
             core.require(value >= 0, f"{name} must be >= 0, got {value}")
         core.require(self.num_blocks >= 1, "at least one block is needed (num_small + num_large + ...)")
+        core.require(self.push in PUSH_RULES, f"push must be one of {PUSH_RULES}, got {self.push!r}")
+        large, very_large = (2, 3) if self.push == "together" else (1, 2)
         core.require(
-            self.num_large == 0 or self.num_agents >= 2,
-            f"large blocks need 2 agents to move, got num_agents={self.num_agents}",
+            self.num_large == 0 or self.num_agents >= large,
+            f"large blocks need {large} agents to move, got num_agents={self.num_agents}",
         )
         core.require(
-            self.num_very_large == 0 or self.num_agents >= 3,
-            f"very large blocks need 3 agents to move, got num_agents={self.num_agents}",
+            self.num_very_large == 0 or self.num_agents >= very_large,
+            f"very large blocks need {very_large} agents to move, got num_agents={self.num_agents}",
         )
         core.require(self.size >= 5, f"size must be >= 5, got {self.size}")
-        spawn = (self.size - 2) * (self.size - 3)
+        core.require(
+            1 <= self.far_margin <= self.size - 3,
+            f"far_margin must be in [1, size - 3 = {self.size - 3}], got {self.far_margin}",
+        )
+        spawn = (self.size - 2) * (self.size - 2 - self.far_margin)
         core.require(
             self.num_blocks <= spawn,
             f"{self.num_blocks} blocks do not fit the {spawn} spawn cells of a size-{self.size} arena",
@@ -161,6 +193,8 @@ class PushBlockState:
     block_pos: jax.Array  # [K, 2] int32 (last position once scored)
     block_alive: jax.Array  # [K] bool: not yet scored
     time: jax.Array  # [] int32
+    push_dir: jax.Array  # [K] int32: the move (1-4) that pushed the block at the last step, 0 at rest
+    momentum: jax.Array  # [K] int32: pushes gathered towards the next cell (0 with push="together")
 
 
 def _same(a: jax.Array, b: jax.Array) -> jax.Array:
@@ -181,6 +215,10 @@ class PushBlock(core.Env):
         self.obs_dim = 4 + 3 * self.num_blocks + 3 * (p.num_agents - 1)
         need = np.repeat(np.array([1, 2, 3]), [p.num_small, p.num_large, p.num_very_large])
         self.block_need = jnp.asarray(need, jnp.int32)  # [K], also the block's value
+        self.momentum = p.push == "momentum"
+        # the fewest agents at one step that move a block at all (its friction)
+        fewest = np.maximum(need - 1, 1) if self.momentum else need
+        self.block_fewest = jnp.asarray(fewest, jnp.int32)  # [K]
         self.total_value = int(need.sum())
         self.step_penalty = float(p.time_penalty) / p.max_steps
         others = (np.arange(p.num_agents)[:, None] + np.arange(1, p.num_agents)[None, :]) % p.num_agents
@@ -188,7 +226,7 @@ class PushBlock(core.Env):
         S = p.size
         xs, ys = np.meshgrid(np.arange(S), np.arange(S), indexing="ij")
         self._cells = jnp.asarray(np.stack([xs.ravel(), ys.ravel()], -1), jnp.int32)  # [S*S, 2]
-        block_spawn = ((xs >= 1) & (xs <= S - 2) & (ys >= 1) & (ys <= S - 3)).ravel()
+        block_spawn = ((xs >= 1) & (xs <= S - 2) & (ys >= p.far_margin) & (ys <= S - 3)).ravel()
         agent_spawn = (ys <= S - 2).ravel()
         self._block_cells = jnp.asarray(np.flatnonzero(block_spawn), jnp.int32)  # cell ids
         self._agent_cells = jnp.asarray(np.flatnonzero(agent_spawn), jnp.int32)
@@ -208,6 +246,8 @@ class PushBlock(core.Env):
             block_pos=self._cells[block_idx],
             block_alive=jnp.ones((K,), bool),
             time=jnp.zeros((), jnp.int32),
+            push_dir=jnp.zeros((K,), jnp.int32),
+            momentum=jnp.zeros((K,), jnp.int32),
         )
 
     # -- one step ------------------------------------------------------------------
@@ -228,7 +268,13 @@ class PushBlock(core.Env):
         best = jnp.argmax(counts, axis=-1)
         top = jnp.max(counts, axis=-1)
         unique = jnp.sum(counts == top[:, None], axis=-1) == 1
-        want = s.block_alive & unique & (top >= self.block_need)
+        pushed = s.block_alive & unique & (top >= self.block_fewest)  # [K]
+        if self.momentum:
+            again = pushed & (s.push_dir == best + 1)
+            momentum = jnp.where(pushed, jnp.where(again, s.momentum, 0) + top, 0)
+        else:
+            momentum = jnp.where(pushed, top, 0)
+        want = pushed & (momentum >= self.block_need)
         target = s.block_pos + jnp.asarray(MOVES)[best + 1]  # [K, 2]
         inside = jnp.all((target >= 0) & (target < S), axis=-1)
         on_block = jnp.any(_same(target, s.block_pos) & s.block_alive[None, :], axis=1)
@@ -238,10 +284,21 @@ class PushBlock(core.Env):
         block_pos = jnp.where(moves[:, None], target, s.block_pos)
         scored = moves & (block_pos[:, 1] == S - 1)
         block_alive = s.block_alive & ~scored
+        if self.momentum:
+            rest = ~pushed | (want & ~moves)  # not pushed on, or stopped by an obstacle
+            over = jnp.clip(momentum - self.block_need, 0, self.block_need - 1)
+            momentum = jnp.where(rest, 0, jnp.where(moves, over, momentum))
+            push_dir = jnp.where(rest, 0, best + 1).astype(jnp.int32)
+            # a pusher presses on: it does not walk on while its block stays
+            facing = behind.T[jnp.clip(act - 1, 0, 3)]  # [A, K]: b is pushed on the face a pushes
+            held = jnp.any(pushes & facing & ~moves[None, :], axis=1)  # [A]
+        else:
+            momentum = push_dir = jnp.zeros((self.num_blocks,), jnp.int32)
+            held = jnp.zeros((self.num_agents,), bool)
 
         # 2. agents
         goal = s.agent_pos + move
-        trying = act > 0
+        trying = (act > 0) & ~held
         ok = jnp.all((goal >= 0) & (goal < S), axis=-1)
         ok &= ~jnp.any(_same(goal, block_pos) & block_alive[None, :], axis=1)
         not_me = ~jnp.eye(self.num_agents, dtype=bool)
@@ -252,7 +309,14 @@ class PushBlock(core.Env):
         # 3. rewards and the end
         value = jnp.sum(jnp.where(scored, self.block_need, 0)).astype(jnp.float32)
         success = ~jnp.any(block_alive)
-        s = s.replace(agent_pos=agent_pos, block_pos=block_pos, block_alive=block_alive, time=s.time + 1)
+        s = s.replace(
+            agent_pos=agent_pos,
+            block_pos=block_pos,
+            block_alive=block_alive,
+            time=s.time + 1,
+            push_dir=push_dir,
+            momentum=momentum,
+        )
         info = {
             "success": success.astype(jnp.float32),
             "blocks_scored": jnp.sum(scored).astype(jnp.float32),
