@@ -546,8 +546,8 @@ def _returns(env, scripted: bool, n_envs: int, seed: int = 0) -> np.ndarray:
 
 def test_default_length_leaves_room_above_the_reference():
     """At the default episode length (150 decisions) the scripted heuristic clears
-    the paper's reference return of 9 (9.9 over 2048 episodes, against 8.5 at 100
-    decisions), and a random policy stays below 0 (-0.23); the time penalty still
+    the paper's reference return of 9 (9.36 over 2048 episodes, against 8.41 at 100
+    decisions), and a random policy stays below 0 (-0.15); the time penalty still
     totals -0.5 per episode."""
     env = make()
     assert env.max_steps == 150 and env.params.time_penalty == 0.5

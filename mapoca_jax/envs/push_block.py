@@ -102,19 +102,20 @@ Parameters (``envs.make("push_block", **overrides)``)
 
 Episode length
     The paper's reference return is 9 (of the 12 available). At ``max_steps=100``
-    the scripted policy below returns 8.5, so the reference would sit at what a
+    the scripted policy below returns 8.4, so the reference would sit at what a
     full-state script reaches and a learner could not be asked for it; from 150
-    decisions on it clears the reference (150: 9.9, 200: 10.2). The default is
-    150, the shortest of these: the time penalty keeps its weight (its total stays
+    decisions on it clears the reference (150: 9.4, 200: 9.6). The default is 150,
+    the shortest of these: the time penalty keeps its weight (its total stays
     ``-time_penalty`` per episode however long the episode).
 
 Reference figures (defaults, ``max_steps=150``; first episode of each of 2048
-vmapped envs): a uniformly random policy returns -0.20 on average (it scores 0.30
+vmapped envs): a uniformly random policy returns -0.15 on average (it scores 0.35
 of the 12 available, none clears the arena); the scripted
 :func:`heuristic_actions` (full state, shortest paths, one push at a time, with
-the whole crew a block needs at once) returns 9.9 and clears the arena in 76% of
-episodes (with ``max_steps=100``: random -0.28, scripted 8.5). With
-``push="together"``: random -0.23, scripted 9.9 (100 steps: -0.31, 8.5).
+the whole crew a block needs at once) returns 9.36 (9.71 scored) and clears the
+arena in 72% of episodes (with ``max_steps=100``: random -0.25, scripted 8.41 and
+54%). Earlier versions (``push="together", far_margin=1``): random -0.23, scripted
+9.88.
 """
 
 from __future__ import annotations
