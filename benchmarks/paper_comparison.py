@@ -256,7 +256,7 @@ def _minutes(seconds: float) -> str:
 FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {
     "baton_pass": ("return 0.01", "return 18.41, the cap of 20 foods in every episode"),
     "dungeon_escape_hard": ("success 0.008", "success 0.982"),
-    "push_block": ("return -0.23", "return 9.88"),
+    "push_block": ("return -0.15", "return 9.36"),
     "simple_spread": ("team return -27.1", "none written"),
 }
 
