@@ -97,6 +97,10 @@ def add_config_flags(parser: argparse.ArgumentParser) -> None:
         if not field.metadata.get("flag", True):
             continue
         default = getattr(defaults, field.name)
+        if isinstance(default, bool):  # --name / --no-name
+            action = argparse.BooleanOptionalAction
+            parser.add_argument(flag(field.name), action=action, default=default, help=field_help(field.name))
+            continue
         kind = devices_type if field.name == "devices" else type(default)
         parser.add_argument(flag(field.name), type=kind, default=default, help=field_help(field.name))
     parser.add_argument("--env-kw", nargs="*", default=[], metavar="KEY=VALUE", help=field_help("env_kwargs"))

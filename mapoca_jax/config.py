@@ -127,6 +127,12 @@ class TrainConfig:
         "(gru: a GRU over each agent's life, reset where a new agent takes a slot; minibatches "
         "are then whole environments' segments, so num-minibatches must divide num-envs)",
     )
+    share_actor: bool = _field(
+        True,
+        "one actor for every agent slot (--no-share-actor: each slot its own actor parameters, "
+        "vmapped over slots; they belong to the slot, so on Baton Pass each new agent acts with "
+        "the parameters of the slot it takes)",
+    )
     preset: str = _field(
         "none",
         "start from a preset: {presets}. paper: the paper's (ML-Agents') "
@@ -262,6 +268,10 @@ def validate(config: TrainConfig) -> None:
             f"with memory {config.memory!r} minibatches are whole environments: num_envs "
             f"({config.num_envs}) must divide into {config.num_minibatches} minibatches"
         )
+    if not config.share_actor and config.memory != "none":
+        raise ValueError(
+            f"--no-share-actor does not yet work with memory {config.memory!r}; use --memory none"
+        )
     _validate_devices(config)
     if config.total_steps < config.batch_size:
         raise ValueError(
@@ -309,7 +319,7 @@ def _validate_devices(config: TrainConfig) -> None:
 
 # Fields added after run folders were first written, with the value that an older
 # folder's config (which lacks the key) meant.
-ADDED_LATER: dict[str, Any] = {"memory": "none"}
+ADDED_LATER: dict[str, Any] = {"memory": "none", "share_actor": True}
 
 
 def config_from_dict(raw: Any, where: str = "config") -> TrainConfig:

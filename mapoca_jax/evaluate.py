@@ -21,6 +21,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from mapoca_jax import checkpoint, cli
@@ -55,7 +56,7 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
             params = ckpt.restore(template, config)[0].params
         finally:
             ckpt.close()
-    return trainer, params["actor"]
+    return trainer, jax.tree.map(jnp.asarray, params["actor"])  # arrays, not numpy constants
 
 
 def evaluate(

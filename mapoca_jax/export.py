@@ -15,7 +15,8 @@ package:
     (``jax.random.key_data(jax.random.key(seed))``).
 ``actor.onnx`` (with ``--onnx``; the ``[onnx]`` extra, through jax2onnx)
     inputs ``obs`` f32[n, D] and ``action_mask`` bool[n, U]; outputs the greedy
-    actions int32[n] and the actor's probabilities f32[n, U] (to sample from).
+    actions int32[n] and the actor's probabilities f32[n, U] (to sample from); for
+    shared actors without memory.
 ``policy.json``
     what the functions expect: the environment and its parameters, ``obs_dim``,
     ``num_actions``, ``num_agents``, the algorithm, the platforms, the sha256 of the
@@ -29,7 +30,11 @@ from zeros) and the first call's memory is ``zeros [n, H]``; ``policy.json`` giv
 ``memory`` and ``memory_size``. ONNX export is for actors without memory.
 
 ``n`` is symbolic: any number of agents (or of environments times agents) in one
-call. The functions are lowered for CPU and CUDA (``--platforms``). Loading::
+call. An actor per slot (``--no-share-actor``) reads whole teams: ``obs f32[n,
+num_agents, D]`` and ``action_mask bool[n, num_agents, U]`` for ``n`` environments,
+slot ``i``'s parameters acting on ``obs[:, i]``, and returns ``int32[n,
+num_agents]`` (no ONNX export). The functions are lowered for CPU and CUDA
+(``--platforms``). Loading::
 
     from jax import export
     act = export.deserialize(open("actor/greedy.jaxexport", "rb").read())
@@ -110,10 +115,14 @@ def export_actor(
     recurrent = isinstance(trainer.actor, RecurrentActor)
     if recurrent and onnx:
         raise ValueError("--onnx exports actors without memory; this run's is recurrent (--memory gru)")
+    if onnx and not trainer.config.share_actor:
+        raise ValueError("--onnx exports shared actors; this run has an actor per slot (--no-share-actor)")
     greedy, sample = actor_functions(trainer.actor, actor_params)
     (n,) = export.symbolic_shape("n")
-    obs = jax.ShapeDtypeStruct((n, env.obs_dim), jnp.float32)
-    mask = jax.ShapeDtypeStruct((n, env.num_actions), jnp.bool_)
+    per_slot = not trainer.config.share_actor
+    lead = (n, env.num_agents) if per_slot else (n,)  # an actor per slot reads whole teams
+    obs = jax.ShapeDtypeStruct((*lead, env.obs_dim), jnp.float32)
+    mask = jax.ShapeDtypeStruct((*lead, env.num_actions), jnp.bool_)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     inputs = (obs, mask)
     if recurrent:
@@ -153,6 +162,8 @@ def export_actor(
             "sample.jaxexport": "act(key u32[2], obs, action_mask) -> int32[n] (threefry key data)",
         },
         **({"functions": functions} if recurrent else {}),
+        **({"functions": _slot_functions()} if per_slot else {}),
+        "share_actor": config.share_actor,
         "actor_params_sha256": hashlib.sha256(serialization.to_bytes(actor_params)).hexdigest(),
         "jax": jax.__version__,
         "run": os.path.abspath(run_dir),
@@ -162,6 +173,15 @@ def export_actor(
         logger.write_atomic(os.path.join(out, name), blob)
     logger.write_atomic(os.path.join(out, "policy.json"), json.dumps(meta, indent=2).encode())
     return meta
+
+
+def _slot_functions() -> dict[str, str]:
+    """``policy.json``'s signatures of an actor per slot (``--no-share-actor``)."""
+    team = "obs f32[n, num_agents, obs_dim], action_mask bool[n, num_agents, num_actions]"
+    return {
+        "greedy.jaxexport": f"act({team}) -> int32[n, num_agents] (slot i's actor on obs[:, i])",
+        "sample.jaxexport": "act(key u32[2], obs, action_mask) -> int32[n, num_agents] (threefry key data)",
+    }
 
 
 def _onnx(actor: Any, actor_params: Any, obs: Any, mask: Any) -> bytes:

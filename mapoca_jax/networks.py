@@ -191,6 +191,14 @@ class Actor(nn.Module):
         return masked_logits(logits, action_mask)
 
 
+# ``--no-share-actor``: one Actor per agent slot, its parameters stacked on a leading
+# slot axis ``[A, ...]`` and applied with ``vmap`` over the slot axis of ``obs
+# [..., A, D]`` and ``action_mask [..., A, U]`` (so ``[..., A, U]`` logits, as from
+# the shared Actor, and one batched matmul per layer). Each slot's parameters are
+# initialised from their own key.
+SlotActor = nn.vmap(Actor, variable_axes={"params": 0}, split_rngs={"params": True}, in_axes=-2, out_axes=-2)
+
+
 MEMORIES = ("none", "gru")  # TrainConfig.memory, --memory
 
 

@@ -38,7 +38,7 @@ from mapoca_jax.algos.losses import (
     sample_categorical,
 )
 from mapoca_jax.config import HParams, TrainConfig
-from mapoca_jax.networks import Actor, Memory, RecurrentActor, gru_scan
+from mapoca_jax.networks import Actor, Memory, RecurrentActor, SlotActor, gru_scan
 from mapoca_jax.rollout import live_actions
 
 
@@ -81,7 +81,7 @@ class Trainer(NamedTuple):
     config: TrainConfig
     env: envs.Env
     algo: Any
-    actor: Actor
+    actor: Any  # networks.Actor; SlotActor with --no-share-actor; RecurrentActor with --memory gru
     init: Any
     update: Any
     run_chunk: Any
@@ -133,7 +133,10 @@ def make_trainer(config: TrainConfig) -> Trainer:
     # same networks on those features.
     recurrent = config.memory == "gru"
     net = dict(hidden=config.hidden, layers=config.layers, init_scheme=config.init)
-    actor = RecurrentActor(env.num_actions, **net) if recurrent else Actor(env.num_actions, **net)
+    if recurrent:
+        actor = RecurrentActor(env.num_actions, **net)
+    else:  # shared, or one per slot (--no-share-actor)
+        actor = (Actor if config.share_actor else SlotActor)(env.num_actions, **net)
     critic_memory = Memory(config.hidden, config.init) if recurrent else None
     B, T, A = config.num_envs, config.num_steps, env.num_agents
     M = config.batch_size // config.num_minibatches
