@@ -247,9 +247,11 @@ def validate(config: TrainConfig) -> None:
         if isinstance(value, float) and not math.isfinite(value):
             raise ValueError(f"{field.name} must be a finite number, got {value}")
     check_seed(config.seed)
-    envs.make(config.env, **dict(config.env_kwargs))  # unknown env or parameter: ValueError
+    env = envs.make(config.env, **dict(config.env_kwargs))  # unknown env or parameter: ValueError
     if config.algo not in algos.names():
         raise ValueError(f"unknown algo {config.algo!r}; choose one of: {', '.join(algos.names())}")
+    if config.memory != "none" and algos.make(config.algo, env, config).sequential:
+        raise ValueError(f"--algo {config.algo} does not yet work with memory; use --memory none")
     for name in ("num_envs", "num_steps", "num_epochs", "num_minibatches", "hidden", "layers", "heads"):
         if getattr(config, name) < 1:
             raise ValueError(f"{name} must be a positive integer, got {getattr(config, name)}")

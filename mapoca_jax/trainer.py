@@ -10,7 +10,9 @@ Read top to bottom, ``make_trainer`` is the whole algorithm loop:
 2. ``algo.targets``: lambda-returns and per-agent advantages, normalised over the
    live (step, agent) entries of the batch.
 3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
-   ``L = L_clip + L_critic - ent_coef * H``, all inside ``lax.scan``.
+   ``L = L_clip + L_critic - ent_coef * H``, all inside ``lax.scan``. A
+   sequential algorithm (HAPPO) instead trains its critic apart, then each
+   agent's actor in turn (``sequential_update``).
 
 ``make_train(config)`` returns ``train(key, hparams=None)``, the whole run as one
 pure function (``jax.jit`` it, or ``jax.vmap`` it over keys and hyperparameters).
@@ -30,6 +32,7 @@ from flax import struct
 
 from mapoca_jax import algos, envs
 from mapoca_jax.algos.base import Trajectory
+from mapoca_jax.algos.happo import next_factor
 from mapoca_jax.algos.losses import (
     log_prob_and_entropy,
     masked_mean,
@@ -148,6 +151,28 @@ def make_trainer(config: TrainConfig) -> Trainer:
         return adam
 
     tx = optax.inject_hyperparams(make_optimizer)(learning_rate=config.learning_rate)
+    sequential = algo.sequential
+    per_slot = not config.share_actor
+    if sequential and recurrent:
+        raise ValueError(f"--algo {config.algo} does not yet work with memory; use --memory none")
+
+    def with_learning_rate(state, learning_rate):
+        """An ``inject_hyperparams`` state (or one per slot) stepping at ``learning_rate``."""
+        lr = jnp.broadcast_to(
+            jnp.asarray(learning_rate, jnp.float32), state.hyperparams["learning_rate"].shape
+        )
+        return state._replace(hyperparams={**state.hyperparams, "learning_rate": lr})
+
+    def init_optimizer(params, learning_rate):
+        """One Adam over all parameters; for a sequential algorithm one for the
+        critic and one for the actor, or one per slot with an actor per slot."""
+        if not sequential:
+            return with_learning_rate(tx.init(params), learning_rate)
+        actor_state = jax.vmap(tx.init)(params["actor"]) if per_slot else tx.init(params["actor"])
+        return {
+            "actor": with_learning_rate(actor_state, learning_rate),
+            "critic": with_learning_rate(tx.init(params["critic"]), learning_rate),
+        }
 
     def init(key: jax.Array, hp: HParams) -> RunnerState:
         key = as_key(key, config.prng_impl)
@@ -169,8 +194,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 "critic": algo.init(k_critic, ts.obs[0], no_actions, ts.active[0]),
             }
             hidden = {}
-        opt_state = tx.init(params)
-        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.learning_rate, jnp.float32)
+        opt_state = init_optimizer(params, hp.learning_rate)
         return RunnerState(
             params=params,
             opt_state=opt_state,
@@ -329,7 +353,117 @@ def make_trainer(config: TrainConfig) -> Trainer:
         updates, opt_state = tx.update(grads, opt_state, params)
         return (optax.apply_updates(params, updates), opt_state), metrics
 
-    def update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
+    def minibatches(key: jax.Array, data: Any) -> Any:
+        """``data`` (leaves ``[N, ...]``, N = T B env-steps) shuffled into
+        ``[num_minibatches, M, ...]``."""
+        permutation = shuffle_order(key, T * B)
+        return jax.tree.map(lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), data)
+
+    def adam_epochs(step, carry, key: jax.Array, data: Any):
+        """``num_epochs`` passes of ``step(carry, minibatch) -> (carry, metrics)``
+        over ``data`` reshuffled each epoch -> ``(carry, metrics [E, n])``."""
+
+        def epoch(carry, k):
+            return jax.lax.scan(step, carry, minibatches(k, data))
+
+        return jax.lax.scan(epoch, carry, jax.random.split(key, config.num_epochs))
+
+    def sequential_update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
+        """HAPPO's update (:mod:`mapoca_jax.algos.happo`): the critic's epochs with
+        its own Adam, then a ``lax.scan`` over a random order of the agent slots,
+        each slot's epochs on its own clipped surrogate weighted by the factor
+        ``M [N]`` of the slots updated before it."""
+        rs, traj, stats = rollout(rs)
+        targets, advantage, critic_params = algo.targets(traj, hp, rs.params["critic"])
+        advantage = normalize(advantage, traj.active)
+        flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
+        batch, _, _ = flat
+        # The epochs' minibatch orders are the joint update's, for the critic and for
+        # every agent's turn (so with one agent this is PPO's update exactly).
+        key, k_epochs = jax.random.split(rs.key)
+        opt = {k: with_learning_rate(v, hp.learning_rate) for k, v in rs.opt_state.items()}
+
+        def critic_objective(params, mb_batch, mb_targets):
+            loss, metrics = algo.critic_loss(params, mb_batch, mb_targets, hp)
+            return loss, {**metrics, "critic_loss": loss}
+
+        def critic_step(carry, mb):
+            params, state = carry
+            mb_batch, mb_targets, _ = mb
+            grads, metrics = jax.grad(critic_objective, has_aux=True)(params, mb_batch, mb_targets)
+            updates, state = tx.update(grads, state, params)
+            return (optax.apply_updates(params, updates), state), metrics
+
+        (critic_params, critic_state), critic_metrics = adam_epochs(
+            critic_step, (critic_params, opt["critic"]), k_epochs, flat
+        )
+
+        take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
+        put = lambda tree, i, part: jax.tree.map(lambda x, p: x.at[i].set(p), tree, part)
+
+        def agent_turn(carry, i):
+            actor_params, actor_state, factor = carry
+
+            def own_loss(own_params, full_params, mb):
+                mb_batch, _, mb_advantage, mb_factor = mb
+                full = put(full_params, i, own_params) if per_slot else own_params
+                logits = actor.apply(full, mb_batch.obs, mb_batch.action_mask)  # [M, A, U]
+                log_prob, entropy = log_prob_and_entropy(logits, mb_batch.action)
+                live = mb_batch.active[:, i]
+                surrogate, clip_fraction = ppo_policy_loss(
+                    log_prob[:, i], mb_batch.log_prob[:, i], mb_factor * mb_advantage[:, i], live, hp.clip_eps
+                )
+                entropy = masked_mean(entropy[:, i], live)
+                metrics = {
+                    "policy_loss": surrogate,
+                    "entropy": entropy,
+                    "approx_kl": masked_mean(mb_batch.log_prob[:, i] - log_prob[:, i], live),
+                    "clip_fraction": clip_fraction,
+                }
+                return surrogate - hp.ent_coef * entropy, metrics
+
+            def actor_step(carry, mb):
+                params, state = carry
+                own, own_state = (take(params, i), take(state, i)) if per_slot else (params, state)
+                grads, metrics = jax.grad(own_loss, has_aux=True)(own, params, mb)
+                updates, new_state = tx.update(grads, own_state, own)
+                # A slot with no live step in the minibatch takes no step (Adam's
+                # momentum would otherwise move its parameters without any data).
+                stepped = jnp.any(mb[0].active[:, i])
+                keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(stepped, n, o), new, old)
+                own, own_state = keep(optax.apply_updates(own, updates), own), keep(new_state, own_state)
+                if per_slot:
+                    return (put(params, i, own), put(state, i, own_state)), metrics
+                return (own, own_state), metrics
+
+            (actor_params, actor_state), metrics = adam_epochs(
+                actor_step, (actor_params, actor_state), k_epochs, (*flat, factor)
+            )
+            logits = actor.apply(actor_params, batch.obs, batch.action_mask)
+            log_prob, _ = log_prob_and_entropy(logits, batch.action)
+            factor = next_factor(factor, log_prob[:, i], batch.log_prob[:, i], batch.active[:, i])
+            return (actor_params, actor_state, factor), metrics
+
+        order = shuffle_order(jax.random.fold_in(k_epochs, A), A)
+        (actor_params, actor_state, _), actor_metrics = jax.lax.scan(
+            agent_turn, (rs.params["actor"], opt["actor"], jnp.ones((T * B,), jnp.float32)), order
+        )
+        # the actors' metrics: the mean over the turns of the slots that held an agent
+        held = jnp.any(batch.active, axis=0)[order].astype(jnp.float32)  # [A]
+        turns = lambda m: jnp.sum(jnp.mean(m, axis=(1, 2)) * held) / jnp.maximum(jnp.sum(held), 1.0)
+        metrics = {**jax.tree.map(turns, actor_metrics), **jax.tree.map(jnp.mean, critic_metrics)}
+        critic_loss = metrics.pop("critic_loss")
+        metrics["loss"] = metrics["policy_loss"] - hp.ent_coef * metrics["entropy"] + critic_loss
+        params = {**rs.params, "actor": actor_params, "critic": critic_params}
+        rs = rs.replace(
+            params=params,
+            opt_state={"actor": actor_state, "critic": critic_state},
+            key=key,
+            update=rs.update + 1,
+        )
+        return rs, {**metrics, **stats}
+
+    def joint_update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
         first_hidden = rs.hidden  # where the segment's recurrences start
         rs, traj, stats = rollout(rs)
         # The algorithm may refresh statistics it keeps in its critic parameters
@@ -349,26 +483,22 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 shuffled = jax.tree.map(by_env, (traj, targets, advantage))
                 shuffled = (*shuffled, jax.tree.map(first, first_hidden))
             else:
-                permutation = shuffle_order(key, T * B)
-                shuffled = jax.tree.map(
-                    lambda x: x[permutation].reshape((config.num_minibatches, M) + x.shape[1:]), flat
-                )
+                shuffled = minibatches(key, flat)
 
             return jax.lax.scan(lambda carry, mb: minibatch_step(carry, mb, hp), carry, shuffled)
 
         key, k_epochs = jax.random.split(rs.key)
         # Adam's step size is ``hp``'s at every update (not only the one given at
         # init), so a run resumed with another learning rate uses it.
-        learning_rate = jnp.asarray(hp.learning_rate, jnp.float32)
-        opt_state = rs.opt_state._replace(
-            hyperparams={**rs.opt_state.hyperparams, "learning_rate": learning_rate}
-        )
+        opt_state = with_learning_rate(rs.opt_state, hp.learning_rate)
         (params, opt_state), metrics = jax.lax.scan(
             epoch, (params, opt_state), jax.random.split(k_epochs, config.num_epochs)
         )
         rs = rs.replace(params=params, opt_state=opt_state, key=key, update=rs.update + 1)
         metrics = jax.tree.map(jnp.mean, metrics)
         return rs, {**metrics, **stats}
+
+    update = sequential_update if sequential else joint_update
 
     def run_chunk(rs: RunnerState, hp: HParams, n: int) -> tuple[RunnerState, dict]:
         return jax.lax.scan(lambda s, _: update(s, hp), rs, None, length=n)

@@ -39,8 +39,8 @@ def test_slot_actor_is_one_actor_per_slot():
 @pytest.mark.parametrize("algo", ["mapoca"])
 def test_an_update_moves_only_the_slots_that_held_an_agent(algo):
     """Baton Pass starts each episode with one agent in slot 0; the slots that no
-    agent took during the update's rollout get no gradient, so Adam leaves their
-    parameters exactly as they were."""
+    agent took during the first update's rollout get no gradient, so Adam (with no
+    momentum yet) leaves their parameters exactly as they were."""
     config = TrainConfig(env="baton_pass", algo=algo, share_actor=False, **TINY)
     trainer = make_trainer(config)
     hp = config.hparams()

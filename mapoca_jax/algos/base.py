@@ -90,6 +90,11 @@ class Algorithm(NamedTuple):
     ``critic_loss(critic_params, batch, targets, hparams) -> (loss, metrics)``
         on a minibatch of flattened env-steps ``[M, ...]``; ``metrics`` has the
         keys the algorithm registered (:func:`metric_names`).
+    ``sequential``
+        the agents' actors are updated one after another in a random order, each
+        on PPO's surrogate weighted by the earlier agents' probability ratios, and
+        the critic apart with its own optimiser (HAPPO, :mod:`happo`); otherwise
+        actor and critic take joint Adam steps on one loss.
     """
 
     name: str
@@ -97,6 +102,7 @@ class Algorithm(NamedTuple):
     rollout: Callable
     targets: Callable
     critic_loss: Callable
+    sequential: bool = False
 
 
 def checked_targets(targets: Callable) -> Callable:

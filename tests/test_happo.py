@@ -1,0 +1,99 @@
+"""HAPPO (``--algo happo``): the factor of the agents updated before, PPO with one
+agent, turns that leave empty slots alone, and a run that trains."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from conftest import TINY
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from mapoca_jax.algos.happo import next_factor
+from mapoca_jax.config import TrainConfig
+from mapoca_jax.trainer import make_trainer
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), agents=st.integers(1, 6), p_live=st.floats(0.0, 1.0))
+def test_the_factor_is_the_product_of_the_earlier_agents_ratios_with_dead_agents_at_one(seed, agents, p_live):
+    rng = np.random.default_rng(seed)
+    N = 7
+    new = rng.normal(size=(agents, N)).astype(np.float32)
+    old = rng.normal(size=(agents, N)).astype(np.float32)
+    live = rng.random((agents, N)) < p_live
+    order = rng.permutation(agents)
+    factor = jnp.ones((N,), jnp.float32)
+    for m, i in enumerate(order):
+        expected = np.ones(N)
+        for k in order[:m]:
+            expected *= np.where(live[k], np.exp(new[k] - old[k]), 1.0)
+        np.testing.assert_allclose(factor, expected, rtol=1e-5)
+        factor = next_factor(factor, new[i], old[i], live[i])
+
+
+def _one_update(config: TrainConfig, updates: int = 1):
+    trainer = make_trainer(config)
+    hp = config.hparams()
+    state = jax.jit(trainer.init)(jax.random.key(3), hp)
+    update = jax.jit(trainer.update)
+    states = [state]
+    for _ in range(updates):
+        states.append(update(states[-1], hp)[0])
+    return trainer, states
+
+
+def test_happo_with_one_agent_is_ppo():
+    """One agent, always live: the factor is 1 and HAPPO's turn is PPO's actor step;
+    its critic takes the same Adam steps apart as inside MAPPO's joint loss. (An
+    actor per slot: the turn's take-and-put of the slot's parameters is exercised.)"""
+    one = dict(env="push_block", **TINY, share_actor=False)
+    one["env_kwargs"] = (("num_agents", 1), ("num_large", 0), ("num_very_large", 0))
+    _, (_, happo) = _one_update(TrainConfig(algo="happo", **one))
+    _, (_, mappo) = _one_update(TrainConfig(algo="mappo", **one))
+    for a, b in zip(jax.tree.leaves(happo.params), jax.tree.leaves(mappo.params)):
+        np.testing.assert_allclose(a, b, rtol=2e-5, atol=1e-7)
+
+
+def test_happo_turns_leave_the_slots_without_agents_alone():
+    """Baton Pass, an actor per slot: two updates move slot 0 (each episode's first
+    agent) and leave every slot that held no agent exactly as it was, Adam state
+    included, however the random order placed it."""
+    config = TrainConfig(env="baton_pass", algo="happo", share_actor=False, **TINY)
+    trainer, states = _one_update(config, updates=2)
+    rollout = jax.jit(trainer.rollout)
+    used = np.zeros(trainer.env.num_agents, bool)
+    for state in states[:2]:
+        used |= np.asarray(rollout(state)[1].active).any(axis=(0, 1))
+    assert used[0] and not used.all(), used
+    first, last = states[0], states[-1]
+    pairs = [(first.params["actor"], last.params["actor"])]
+    pairs.append((first.opt_state["actor"].inner_state, last.opt_state["actor"].inner_state))
+    for before, after in pairs:
+        for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+            moved = np.asarray(jnp.any(x != y, axis=tuple(range(1, x.ndim))))
+            np.testing.assert_array_equal(moved[~used], False)
+            assert moved[0]
+
+
+def test_happo_trains_and_reports_the_shared_metrics(tmp_path):
+    from mapoca_jax import algos
+    from mapoca_jax.train import main
+
+    run = str(tmp_path / "run")
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
+    assert main(["--env", "dungeon_escape", "--algo", "happo", *flags, "--out", run, "--quiet"]) == 0
+    import csv
+
+    with open(f"{run}/metrics.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == TINY["total_steps"] // (TINY["num_envs"] * TINY["num_steps"])
+    for name in algos.metric_names("happo"):
+        values = [float(r[name]) for r in rows]
+        assert np.all(np.isfinite(values)), name
+    assert float(rows[-1]["entropy"]) > 0.0
+
+
+def test_happo_with_memory_is_refused_in_one_line(capsys):
+    from training_processes import train_fails_with
+
+    train_fails_with(capsys, ["--algo", "happo", "--memory", "gru"], "does not yet work with memory")
