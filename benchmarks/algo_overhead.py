@@ -3,6 +3,7 @@ at the same settings, timed in turn, as a ratio to MAPPO.
 
     python benchmarks/algo_overhead.py                       # every task, mapoca/mappo/ippo/coma
     python benchmarks/algo_overhead.py --envs dungeon_escape --algos mapoca mappo --reps 5
+    python benchmarks/algo_overhead.py --envs baton_pass --algos mappo happo --no-share-actor
 
 Every algorithm runs the trainer's default configuration (``TrainConfig``: 64
 environments x 64 steps per update, 3 epochs of 4 minibatches, hidden width 64)
@@ -29,6 +30,9 @@ def main(argv=None) -> int:
     p.add_argument("--num-envs", type=int, default=TrainConfig.num_envs)
     p.add_argument("--num-steps", type=int, default=TrainConfig.num_steps)
     p.add_argument("--hidden", type=int, default=TrainConfig.hidden)
+    p.add_argument(
+        "--share-actor", action=argparse.BooleanOptionalAction, default=True, help="one actor for every slot"
+    )
     p.add_argument("--updates", type=int, default=2, help="updates per timed call")
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--out", help="also write the markdown table here")
@@ -39,6 +43,7 @@ def main(argv=None) -> int:
         "",
         f"hidden {args.hidden}, {args.num_envs} envs x {args.num_steps} steps per update, "
         f"{TrainConfig.num_epochs} epochs x {TrainConfig.num_minibatches} minibatches; "
+        f"{'one shared actor' if args.share_actor else 'an actor per slot'}; "
         f"median of {args.reps} rounds of {args.updates} updates",
         "",
         "| env | A | algo | compile (s) | update (ms) | train env-steps/s | mappo / algo | spread |",
@@ -55,6 +60,7 @@ def main(argv=None) -> int:
                 num_steps=args.num_steps,
                 hidden=args.hidden,
                 total_steps=args.num_envs * args.num_steps,
+                share_actor=args.share_actor,
             )
             runners[algo] = UpdateRunner(config)
         A = envs.make(env_name).num_agents

@@ -33,6 +33,7 @@ from flax import struct
 from mapoca_jax import algos, envs
 from mapoca_jax.algos.base import Trajectory
 from mapoca_jax.algos.happo import next_factor
+from mapoca_jax.algos.hatrpo import trust_region_step
 from mapoca_jax.algos.losses import (
     log_prob_and_entropy,
     masked_mean,
@@ -369,10 +370,11 @@ def make_trainer(config: TrainConfig) -> Trainer:
         return jax.lax.scan(epoch, carry, jax.random.split(key, config.num_epochs))
 
     def sequential_update(rs: RunnerState, hp: HParams) -> tuple[RunnerState, dict]:
-        """HAPPO's update (:mod:`mapoca_jax.algos.happo`): the critic's epochs with
-        its own Adam, then a ``lax.scan`` over a random order of the agent slots,
-        each slot's epochs on its own clipped surrogate weighted by the factor
-        ``M [N]`` of the slots updated before it."""
+        """HAPPO's and HATRPO's update (:mod:`mapoca_jax.algos.happo`,
+        :mod:`mapoca_jax.algos.hatrpo`): the critic's epochs with its own Adam, then
+        a ``lax.scan`` over a random order of the agent slots, each slot's turn
+        (clipped epochs, or one trust-region step) on its own surrogate weighted by
+        the factor ``M [N]`` of the slots updated before it."""
         rs, traj, stats = rollout(rs)
         targets, advantage, critic_params = algo.targets(traj, hp, rs.params["critic"])
         advantage = normalize(advantage, traj.active)
@@ -401,8 +403,38 @@ def make_trainer(config: TrainConfig) -> Trainer:
         take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
         put = lambda tree, i, part: jax.tree.map(lambda x, p: x.at[i].set(p), tree, part)
 
-        def agent_turn(carry, i):
-            actor_params, actor_state, factor = carry
+        def trust_region_turn(actor_params, i, factor):
+            """HATRPO's turn of slot ``i``: one natural step on the whole batch."""
+            start = take(actor_params, i) if per_slot else actor_params
+            full = lambda own: put(actor_params, i, own) if per_slot else own
+            logits_of = lambda own: actor.apply(full(own), batch.obs, batch.action_mask)[:, i]  # [N, U]
+            live = batch.active[:, i]
+            reference = jax.nn.log_softmax(jax.lax.stop_gradient(logits_of(start)))
+
+            def surrogate(own):
+                log_prob, _ = log_prob_and_entropy(logits_of(own), batch.action[:, i])
+                ratio = jnp.exp(log_prob - batch.log_prob[:, i])
+                return masked_mean(ratio * factor * flat[2][:, i], live)
+
+            def kl(own):
+                log_p = jax.nn.log_softmax(logits_of(own))
+                p_ref = jnp.exp(reference)
+                per_step = jnp.sum(jnp.where(p_ref > 0, p_ref * (reference - log_p), 0.0), axis=-1)
+                return masked_mean(per_step, live)
+
+            own, info = trust_region_step(surrogate, kl, start)
+            own = jax.tree.map(lambda n, o: jnp.where(jnp.any(live), n, o), own, start)
+            _, entropy = log_prob_and_entropy(logits_of(own), batch.action[:, i])
+            metrics = {
+                "policy_loss": -surrogate(own),
+                "entropy": masked_mean(entropy, live),
+                "approx_kl": info["kl"],
+                "clip_fraction": jnp.zeros((), jnp.float32),  # nothing is clipped
+            }
+            return full(own), metrics
+
+        def clipped_turn(actor_params, actor_state, i, factor):
+            """HAPPO's turn of slot ``i``: its clipped epochs, with its own Adam."""
 
             def own_loss(own_params, full_params, mb):
                 mb_batch, _, mb_advantage, mb_factor = mb
@@ -439,6 +471,14 @@ def make_trainer(config: TrainConfig) -> Trainer:
             (actor_params, actor_state), metrics = adam_epochs(
                 actor_step, (actor_params, actor_state), k_epochs, (*flat, factor)
             )
+            return actor_params, actor_state, metrics
+
+        def agent_turn(carry, i):
+            actor_params, actor_state, factor = carry
+            if algo.sequential == "trust_region":
+                actor_params, metrics = trust_region_turn(actor_params, i, factor)
+            else:
+                actor_params, actor_state, metrics = clipped_turn(actor_params, actor_state, i, factor)
             logits = actor.apply(actor_params, batch.obs, batch.action_mask)
             log_prob, _ = log_prob_and_entropy(logits, batch.action)
             factor = next_factor(factor, log_prob[:, i], batch.log_prob[:, i], batch.active[:, i])
@@ -450,7 +490,8 @@ def make_trainer(config: TrainConfig) -> Trainer:
         )
         # the actors' metrics: the mean over the turns of the slots that held an agent
         held = jnp.any(batch.active, axis=0)[order].astype(jnp.float32)  # [A]
-        turns = lambda m: jnp.sum(jnp.mean(m, axis=(1, 2)) * held) / jnp.maximum(jnp.sum(held), 1.0)
+        per_turn = lambda m: jnp.mean(m.reshape(A, -1), axis=1)
+        turns = lambda m: jnp.sum(per_turn(m) * held) / jnp.maximum(jnp.sum(held), 1.0)
         metrics = {**jax.tree.map(turns, actor_metrics), **jax.tree.map(jnp.mean, critic_metrics)}
         critic_loss = metrics.pop("critic_loss")
         metrics["loss"] = metrics["policy_loss"] - hp.ent_coef * metrics["entropy"] + critic_loss

@@ -97,3 +97,36 @@ def test_happo_with_memory_is_refused_in_one_line(capsys):
     from training_processes import train_fails_with
 
     train_fails_with(capsys, ["--algo", "happo", "--memory", "gru"], "does not yet work with memory")
+
+
+# -- HATRPO ----------------------------------------------------------------------------
+
+
+def test_conjugate_gradient_solves_a_positive_definite_system():
+    from mapoca_jax.algos.hatrpo import conjugate_gradient
+
+    rng = np.random.default_rng(0)
+    Q = rng.normal(size=(6, 6))
+    F = jnp.asarray(Q @ Q.T + 0.5 * np.eye(6), jnp.float32)
+    g = jnp.asarray(rng.normal(size=6), jnp.float32)
+    x = conjugate_gradient(lambda v: F @ v, g, iters=6)  # exact in n steps
+    np.testing.assert_allclose(F @ x, g, rtol=1e-3, atol=1e-4)
+
+
+def test_hatrpo_turns_stay_within_the_kl_bound():
+    """One HATRPO update with an actor per slot: each slot's mean KL from the acting
+    policy to its new one, over its live steps of the batch, is at most 0.01, and
+    the policies do move."""
+    from mapoca_jax.algos.hatrpo import MAX_KL
+
+    config = TrainConfig(env="dungeon_escape", algo="hatrpo", share_actor=False, **TINY)
+    trainer, (before, after) = _one_update(config)
+    _, traj, _ = jax.jit(trainer.rollout)(before)
+    obs, mask, live = traj.obs, traj.action_mask, traj.active
+    log_p = lambda s: jax.nn.log_softmax(trainer.actor.apply(s.params["actor"], obs, mask))
+    old, new = log_p(before), log_p(after)
+    p_old = jnp.exp(old)
+    kl = jnp.sum(jnp.where(p_old > 0, p_old * (old - new), 0.0), axis=-1)  # [T, B, A]
+    per_slot = np.asarray(jnp.sum(kl * live, axis=(0, 1)) / jnp.maximum(jnp.sum(live, axis=(0, 1)), 1))
+    assert np.all(per_slot <= MAX_KL * 1.001), per_slot
+    assert np.all(per_slot > 0), per_slot

@@ -91,10 +91,12 @@ class Algorithm(NamedTuple):
         on a minibatch of flattened env-steps ``[M, ...]``; ``metrics`` has the
         keys the algorithm registered (:func:`metric_names`).
     ``sequential``
-        the agents' actors are updated one after another in a random order, each
-        on PPO's surrogate weighted by the earlier agents' probability ratios, and
-        the critic apart with its own optimiser (HAPPO, :mod:`happo`); otherwise
-        actor and critic take joint Adam steps on one loss.
+        ``""`` (actor and critic take joint Adam steps on one loss), or the agents'
+        actors are updated one after another in a random order, each on its
+        surrogate weighted by the earlier agents' probability ratios, and the
+        critic apart with its own optimiser: ``"clip"`` PPO's clipped epochs
+        (HAPPO, :mod:`happo`), ``"trust_region"`` one KL-constrained natural step
+        (HATRPO, :mod:`hatrpo`).
     """
 
     name: str
@@ -102,7 +104,7 @@ class Algorithm(NamedTuple):
     rollout: Callable
     targets: Callable
     critic_loss: Callable
-    sequential: bool = False
+    sequential: str = ""
 
 
 def checked_targets(targets: Callable) -> Callable:

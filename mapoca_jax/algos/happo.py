@@ -56,7 +56,7 @@ def next_factor(
 
 def make(env, config):
     critic = mappo.make(env, config)
-    return critic._replace(name="happo", sequential=True)
+    return critic._replace(name="happo", sequential="clip")
 
 
 register("happo", make, metrics=("value_loss",))
