@@ -18,8 +18,9 @@ comparison has balanced seeds across algorithms.
 
 ``--variants`` adds the memory variants of each algorithm (``none``: the default
 run): ``frame_stack3`` (``--env-kw frame_stack=3``, the paper's 3 stacked frames)
-and ``gru`` (``--memory gru``), recorded as ``ALGO+VARIANT`` (e.g. ``mapoca+gru``)
-and shown in the same tables.
+and ``gru`` (``--memory gru``), and ``per_slot`` (``--no-share-actor``, HAPPO's and
+HATRPO's reference setting), recorded as ``ALGO+VARIANT`` (e.g. ``mapoca+gru``)
+and shown in the same tables. ``--algos happo hatrpo`` adds those methods.
 
 A finished run is recorded in ``--out/ENV/ALGO-sS.csv`` (its ``metrics.csv``) and
 ``ALGO-sS.json`` (config, compile and train seconds, env-steps/s, machine), the
@@ -70,14 +71,20 @@ BUDGETS = {
     "dungeon_escape": 600_000,
 }
 # Memory variants of a run (``--variants``): the flags they add.
-VARIANTS = {"frame_stack3": ["--env-kw", "frame_stack=3"], "gru": ["--memory", "gru"]}
-VARIANT_LABELS = {"frame_stack3": "3 stacked frames", "gru": "GRU"}
+VARIANTS = {
+    "frame_stack3": ["--env-kw", "frame_stack=3"],
+    "gru": ["--memory", "gru"],
+    "per_slot": ["--no-share-actor"],
+}
+VARIANT_LABELS = {"frame_stack3": "3 stacked frames", "gru": "GRU", "per_slot": "an actor per slot"}
 LABELS = {
     "mapoca": "MA-POCA",
     "mapoca_absorbing": "MA-POCA (absorbing)",
     "coma": "COMA",
     "ippo": "PPO (independent)",
     "mappo": "MAPPO",
+    "happo": "HAPPO",
+    "hatrpo": "HATRPO",
 }
 # The reference a run should reach: (column, threshold, text).
 REFERENCE = {
@@ -448,7 +455,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=algo_registry.names())
     parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1")
     parser.add_argument(
-        "--variants", nargs="+", default=["none"], choices=["none", *VARIANTS], help="memory variants to run"
+        "--variants", nargs="+", default=["none"], choices=["none", *VARIANTS], help="variants to run"
     )
     parser.add_argument(
         "--steps", nargs="*", default=[], metavar="ENV=N", help=f"per-seed budgets (default {BUDGETS})"
