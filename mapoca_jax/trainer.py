@@ -402,12 +402,18 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
         take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
         put = lambda tree, i, part: jax.tree.map(lambda x, p: x.at[i].set(p), tree, part)
+        own_of = lambda actor_params, i: take(actor_params, i) if per_slot else actor_params
+        one_actor = Actor(env.num_actions, **net)  # the shared actor, or one slot's of SlotActor
+
+        def slot_logits(own, b: Trajectory, i):
+            """Slot ``i``'s logits ``[N, U]`` with its own parameters ``own`` (only its column)."""
+            return one_actor.apply(own, b.obs[:, i], b.action_mask[:, i])
 
         def trust_region_turn(actor_params, i, factor):
             """HATRPO's turn of slot ``i``: one natural step on the whole batch."""
-            start = take(actor_params, i) if per_slot else actor_params
+            start = own_of(actor_params, i)
             full = lambda own: put(actor_params, i, own) if per_slot else own
-            logits_of = lambda own: actor.apply(full(own), batch.obs, batch.action_mask)[:, i]  # [N, U]
+            logits_of = lambda own: slot_logits(own, batch, i)
             live = batch.active[:, i]
             reference = jax.nn.log_softmax(jax.lax.stop_gradient(logits_of(start)))
 
@@ -436,28 +442,27 @@ def make_trainer(config: TrainConfig) -> Trainer:
         def clipped_turn(actor_params, actor_state, i, factor):
             """HAPPO's turn of slot ``i``: its clipped epochs, with its own Adam."""
 
-            def own_loss(own_params, full_params, mb):
+            def own_loss(own_params, mb):
                 mb_batch, _, mb_advantage, mb_factor = mb
-                full = put(full_params, i, own_params) if per_slot else own_params
-                logits = actor.apply(full, mb_batch.obs, mb_batch.action_mask)  # [M, A, U]
-                log_prob, entropy = log_prob_and_entropy(logits, mb_batch.action)
+                logits = slot_logits(own_params, mb_batch, i)  # [M, U]
+                log_prob, entropy = log_prob_and_entropy(logits, mb_batch.action[:, i])
                 live = mb_batch.active[:, i]
                 surrogate, clip_fraction = ppo_policy_loss(
-                    log_prob[:, i], mb_batch.log_prob[:, i], mb_factor * mb_advantage[:, i], live, hp.clip_eps
+                    log_prob, mb_batch.log_prob[:, i], mb_factor * mb_advantage[:, i], live, hp.clip_eps
                 )
-                entropy = masked_mean(entropy[:, i], live)
+                entropy = masked_mean(entropy, live)
                 metrics = {
                     "policy_loss": surrogate,
                     "entropy": entropy,
-                    "approx_kl": masked_mean(mb_batch.log_prob[:, i] - log_prob[:, i], live),
+                    "approx_kl": masked_mean(mb_batch.log_prob[:, i] - log_prob, live),
                     "clip_fraction": clip_fraction,
                 }
                 return surrogate - hp.ent_coef * entropy, metrics
 
             def actor_step(carry, mb):
                 params, state = carry
-                own, own_state = (take(params, i), take(state, i)) if per_slot else (params, state)
-                grads, metrics = jax.grad(own_loss, has_aux=True)(own, params, mb)
+                own, own_state = own_of(params, i), own_of(state, i)
+                grads, metrics = jax.grad(own_loss, has_aux=True)(own, mb)
                 updates, new_state = tx.update(grads, own_state, own)
                 # A slot with no live step in the minibatch takes no step (Adam's
                 # momentum would otherwise move its parameters without any data).
@@ -479,9 +484,10 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 actor_params, metrics = trust_region_turn(actor_params, i, factor)
             else:
                 actor_params, actor_state, metrics = clipped_turn(actor_params, actor_state, i, factor)
-            logits = actor.apply(actor_params, batch.obs, batch.action_mask)
-            log_prob, _ = log_prob_and_entropy(logits, batch.action)
-            factor = next_factor(factor, log_prob[:, i], batch.log_prob[:, i], batch.active[:, i])
+            log_prob, _ = log_prob_and_entropy(
+                slot_logits(own_of(actor_params, i), batch, i), batch.action[:, i]
+            )
+            factor = next_factor(factor, log_prob, batch.log_prob[:, i], batch.active[:, i])
             return (actor_params, actor_state, factor), metrics
 
         order = shuffle_order(jax.random.fold_in(k_epochs, A), A)
