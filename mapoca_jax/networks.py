@@ -662,3 +662,131 @@ class ValueMLP(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(x)
         return Dense(1, kernel_init=layer_init(self.init_scheme, "value"))(x)[..., 0]
+
+
+# -- the Multi-Agent Transformer (MAT, Wen et al. 2022) --------------------------------
+
+
+class MultiAgentTransformer(nn.Module):
+    """MAT's encoder-decoder over the agent slots, masked to the live ones.
+
+    Encoder: ``e_i = GELU(W LN(o^i))``, then blocks of self-attention over the live
+    agents and an MLP (post-LayerNorm), giving ``rep [..., A, H]`` and a value per
+    token ``V_i = head(rep_i)``. Decoder: token 0 is a start symbol and token ``k``
+    the one-hot action of the ``k``-th live agent before (in slot order), embedded;
+    blocks of causal self-attention, attention from the encoder's representations
+    (queries) to those tokens (keys and values, causal), and an MLP; logits per
+    token, masked by each agent's available actions. Causal here means: agent ``i``
+    sees the actions of the live agents in slots ``< i``; dead or absent slots are
+    masked out of every attention, as keys, so their tokens carry nothing, and
+    their own rows are meaningless (their logits are masked: action 0).
+
+    ``teacher_forced(obs [..., A, D], action_mask [..., A, U], active [..., A],
+    actions [..., A]) -> (logits [..., A, U], value [..., A])`` is one pass given
+    the actions; :func:`mat_act` picks them one agent at a time. Execution is
+    centralised: every agent's action depends on every live agent's observation.
+    (Post-LayerNorm blocks and GELU MLPs as in MAT's reference code.)"""
+
+    num_actions: int
+    hidden: int = 64
+    layers: int = 1
+    heads: int = 4
+
+    def setup(self) -> None:
+        H = self.hidden
+        self.obs_embed = nn.Dense(H)
+        self.action_embed = nn.Dense(H, use_bias=False)
+        self.enc_mlp = [nn.Sequential([nn.Dense(H), nn.gelu, nn.Dense(H)]) for _ in range(self.layers)]
+        self.dec_mlp = [nn.Sequential([nn.Dense(H), nn.gelu, nn.Dense(H)]) for _ in range(self.layers)]
+        self.value_head = nn.Sequential([nn.Dense(H), nn.gelu, nn.LayerNorm(), nn.Dense(1)])
+        self.policy_head = nn.Sequential([nn.Dense(H), nn.gelu, nn.LayerNorm(), nn.Dense(self.num_actions)])
+        self.enc_norms = [nn.LayerNorm() for _ in range(1 + 2 * self.layers)]
+        self.dec_norms = [nn.LayerNorm() for _ in range(1 + 3 * self.layers)]
+        self.enc_attn = [
+            nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=H, out_features=H)
+            for _ in range(self.layers)
+        ]
+        self.dec_self = [
+            nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=H, out_features=H)
+            for _ in range(self.layers)
+        ]
+        self.dec_cross = [
+            nn.MultiHeadDotProductAttention(num_heads=self.heads, qkv_features=H, out_features=H)
+            for _ in range(self.layers)
+        ]
+
+    def encode(self, obs: jax.Array, active: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``(rep [..., A, H], value [..., A])``."""
+        norm = iter(self.enc_norms)
+        x = nn.gelu(self.obs_embed(next(norm)(obs)))
+        keys = jnp.broadcast_to(active[..., None, :], active.shape + active.shape[-1:])  # [..., A, A]
+        for attn, mlp in zip(self.enc_attn, self.enc_mlp, strict=True):
+            x = next(norm)(x + attn(x, x, x, mask=keys[..., None, :, :]))
+            x = next(norm)(x + mlp(x))
+        return x, self.value_head(x)[..., 0]
+
+    def decode(
+        self, rep: jax.Array, tokens: jax.Array, action_mask: jax.Array, active: jax.Array
+    ) -> jax.Array:
+        """Logits ``[..., A, U]`` from the encoder's ``rep`` and the shifted one-hot
+        action ``tokens [..., A, U + 1]``."""
+        norm = iter(self.dec_norms)
+        A = active.shape[-1]
+        # token k (the action of slot k - 1, or the start) is a key for the rows >= k,
+        # and only when slot k - 1 holds an agent (the start token always counts)
+        token_live = jnp.concatenate([jnp.ones_like(active[..., :1]), active[..., :-1]], axis=-1)
+        causal = jnp.tril(jnp.ones((A, A), bool))
+        mask = causal & token_live[..., None, :]  # [..., A (row), A (token)]
+        x = nn.gelu(self.action_embed(tokens))
+        x = next(norm)(x)
+        for attn1, attn2, mlp in zip(self.dec_self, self.dec_cross, self.dec_mlp, strict=True):
+            x = next(norm)(x + attn1(x, x, x, mask=mask[..., None, :, :]))
+            x = next(norm)(rep + attn2(rep, x, x, mask=mask[..., None, :, :]))
+            x = next(norm)(x + mlp(x))
+        return masked_logits(self.policy_head(x), action_mask)
+
+    def tokens(self, actions: jax.Array) -> jax.Array:
+        """``actions [..., A]`` -> the decoder's input ``[..., A, U + 1]``: the start
+        symbol, then the one-hot action of each slot before."""
+        before = jnp.concatenate([jnp.zeros_like(actions[..., :1]), actions[..., :-1] + 1], axis=-1)
+        return jax.nn.one_hot(before, self.num_actions + 1, dtype=jnp.float32)  # 0: the start symbol
+
+    def teacher_forced(
+        self, obs: jax.Array, action_mask: jax.Array, active: jax.Array, actions: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        rep, value = self.encode(obs, active)
+        return self.decode(rep, self.tokens(actions), action_mask, active), value
+
+    def __call__(self, obs, action_mask, active, actions):
+        return self.teacher_forced(obs, action_mask, active, actions)
+
+
+def mat_act(
+    model: MultiAgentTransformer,
+    params: Any,
+    key: jax.Array,
+    obs: jax.Array,
+    action_mask: jax.Array,
+    active: jax.Array,
+    greedy: bool = False,
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """MAT's acting: ``(actions [..., A], logits [..., A, U], value [..., A])``, the
+    agents' actions drawn one slot at a time (``lax.scan`` over the slots; step
+    ``i`` is a decoder pass given the actions chosen so far, read at row ``i``,
+    which by the causal mask sees only those). Empty slots take action 0."""
+    rep, value = model.apply(params, obs, active, method="encode")
+    A = active.shape[-1]
+
+    def choose(actions, xs):
+        i, k = xs
+        logits = model.apply(params, rep, model.tokens(actions), action_mask, active, method="decode")
+        step = jnp.take(logits, i, axis=-2)  # [..., U]
+        choice = jnp.argmax(step, -1) if greedy else jax.random.categorical(k, step)
+        choice = jnp.where(jnp.take(active, i, axis=-1), choice, 0).astype(jnp.int32)
+        actions = jax.lax.dynamic_update_index_in_dim(actions, choice, i, axis=actions.ndim - 1)
+        return actions, step
+
+    actions, steps = jax.lax.scan(
+        choose, jnp.zeros(active.shape, jnp.int32), (jnp.arange(A), jax.random.split(key, A))
+    )
+    return actions, jnp.moveaxis(steps, 0, -2), value

@@ -1,0 +1,46 @@
+"""The Multi-Agent Transformer's network (``networks.MultiAgentTransformer``):
+acting one agent at a time equals the teacher-forced pass on the same actions, and
+an agent sees exactly the actions of the live agents before it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from mapoca_jax.networks import MultiAgentTransformer, mat_act
+
+A, D, U, B = 4, 6, 5, 3
+MODEL = MultiAgentTransformer(U, hidden=16, layers=2, heads=2)
+_k = jax.random.split(jax.random.key(0), 3)
+OBS = jax.random.normal(_k[0], (B, A, D))
+MASK = (jax.random.uniform(_k[1], (B, A, U)) < 0.7).at[..., 0].set(True)
+ACTIVE = jnp.array([[1, 1, 1, 1], [1, 0, 1, 1], [0, 1, 0, 1]], bool)
+PARAMS = MODEL.init(_k[2], OBS, MASK, ACTIVE, jnp.zeros((B, A), jnp.int32))
+teacher = jax.jit(lambda actions: MODEL.apply(PARAMS, OBS, MASK, ACTIVE, actions))
+
+
+def test_acting_one_agent_at_a_time_equals_the_teacher_forced_pass():
+    act = jax.jit(lambda key: mat_act(MODEL, PARAMS, key, OBS, MASK, ACTIVE))
+    for seed in range(3):
+        actions, logits, value = act(jax.random.key(seed))
+        assert actions.shape == (B, A) and logits.shape == (B, A, U) and value.shape == (B, A)
+        np.testing.assert_array_equal(np.asarray(actions)[~np.asarray(ACTIVE)], 0)
+        assert np.all(np.asarray(MASK)[np.arange(B)[:, None], np.arange(A), np.asarray(actions)])
+        forced, forced_value = teacher(actions)
+        live = np.asarray(ACTIVE)
+        np.testing.assert_allclose(np.asarray(forced)[live], np.asarray(logits)[live], atol=1e-5)
+        np.testing.assert_allclose(forced_value, value, atol=1e-5)
+        assert np.all(np.isfinite(np.asarray(forced)))
+
+
+def test_an_agent_sees_the_actions_of_the_live_agents_before_it_only():
+    actions = jnp.asarray(np.random.default_rng(0).integers(0, U, (B, A)), jnp.int32)
+    base, _ = teacher(actions)
+    for b, i in [(0, 1), (1, 1), (1, 2), (2, 3)]:
+        changed, _ = teacher(actions.at[b, i].set((actions[b, i] + 1) % U))
+        diff = np.abs(np.asarray(changed - base))[b].max(axis=-1)  # [A] rows
+        np.testing.assert_array_equal(diff[: i + 1], 0.0)  # itself and the agents before
+        later = np.asarray(ACTIVE)[b, i + 1 :]
+        if bool(ACTIVE[b, i]):
+            assert np.all(diff[i + 1 :][later] > 0)  # the live agents after it see it
+        else:
+            np.testing.assert_array_equal(diff, 0.0)  # an empty slot's token carries nothing
