@@ -36,7 +36,7 @@ def test_slot_actor_is_one_actor_per_slot():
         np.testing.assert_allclose(logits[:, i], single.apply(own, obs[:, i], mask[:, i]), rtol=1e-6)
 
 
-@pytest.mark.parametrize("algo", ["mapoca"])
+@pytest.mark.parametrize("algo", ["ippo"])
 def test_an_update_moves_only_the_slots_that_held_an_agent(algo):
     """Baton Pass starts each episode with one agent in slot 0; the slots that no
     agent took during the first update's rollout get no gradient, so Adam (with no
