@@ -250,8 +250,13 @@ def validate(config: TrainConfig) -> None:
     env = envs.make(config.env, **dict(config.env_kwargs))  # unknown env or parameter: ValueError
     if config.algo not in algos.names():
         raise ValueError(f"unknown algo {config.algo!r}; choose one of: {', '.join(algos.names())}")
-    if config.memory != "none" and algos.make(config.algo, env, config).sequential:
+    algo = algos.make(config.algo, env, config)
+    if config.memory != "none" and (algo.sequential or algo.act is not None):
         raise ValueError(f"--algo {config.algo} does not yet work with memory; use --memory none")
+    if not config.share_actor and algo.act is not None:
+        raise ValueError(
+            f"--algo {config.algo} is one network for every agent; --no-share-actor does not apply"
+        )
     for name in ("num_envs", "num_steps", "num_epochs", "num_minibatches", "hidden", "layers", "heads"):
         if getattr(config, name) < 1:
             raise ValueError(f"{name} must be a positive integer, got {getattr(config, name)}")

@@ -56,7 +56,8 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
             params = ckpt.restore(template, config)[0].params
         finally:
             ckpt.close()
-    return trainer, jax.tree.map(jnp.asarray, params["actor"])  # arrays, not numpy constants
+    policy = params["critic"] if trainer.algo.act is not None else params["actor"]  # MAT: its network
+    return trainer, jax.tree.map(jnp.asarray, policy)  # arrays, not numpy constants
 
 
 def evaluate(

@@ -68,7 +68,15 @@ def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy | Recurr
     """The policy of ``actor`` with ``actor_params``: the most likely available
     action of every agent (``greedy``) or one sampled from the actor's
     probabilities. A ``networks.Actor`` gives a ``Policy``, a
-    ``networks.RecurrentActor`` a ``RecurrentPolicy`` (its memory the carry)."""
+    ``networks.RecurrentActor`` a ``RecurrentPolicy`` (its memory the carry), an
+    algorithm whose network is the policy (MAT; ``actor_params`` its critic
+    parameters) a ``RecurrentPolicy`` that acts through ``actor.act``."""
+    if getattr(actor, "act", None) is not None:  # algos.Algorithm with its own policy
+
+        def act_centralised(key, carry, obs, action_mask, start, active):
+            return actor.act(actor_params, key, obs, action_mask, active, greedy)[0], carry
+
+        return RecurrentPolicy(initial=lambda batch: (), act=act_centralised)
     if isinstance(actor, RecurrentActor):
 
         def act(key, carry, obs, action_mask, start, active):

@@ -85,7 +85,9 @@ class Trainer(NamedTuple):
     config: TrainConfig
     env: envs.Env
     algo: Any
-    actor: Any  # networks.Actor; SlotActor with --no-share-actor; RecurrentActor with --memory gru
+    # networks.Actor; SlotActor with --no-share-actor; RecurrentActor with --memory gru;
+    # the Algorithm itself for one whose network is the policy (MAT: algo.act)
+    actor: Any
     init: Any
     update: Any
     run_chunk: Any
@@ -153,8 +155,9 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
     tx = optax.inject_hyperparams(make_optimizer)(learning_rate=config.learning_rate)
     sequential = algo.sequential
+    own_policy = algo.act is not None
     per_slot = not config.share_actor
-    if sequential and recurrent:
+    if (sequential or own_policy) and recurrent:
         raise ValueError(f"--algo {config.algo} does not yet work with memory; use --memory none")
 
     def with_learning_rate(state, learning_rate):
@@ -191,7 +194,8 @@ def make_trainer(config: TrainConfig) -> Trainer:
             hidden = {"actor": actor.initial((B, A)), "critic": critic_memory.initial((B, A))}
         else:
             params = {
-                "actor": actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
+                # an algorithm with its own policy network (MAT) keeps it in "critic"
+                "actor": {} if own_policy else actor.init(k_actor, ts.obs[0], ts.action_mask[0]),
                 "critic": algo.init(k_critic, ts.obs[0], no_actions, ts.active[0]),
             }
             hidden = {}
@@ -221,11 +225,16 @@ def make_trainer(config: TrainConfig) -> Trainer:
             h_critic, _ = critic_memory.apply(params["critic_memory"], rs.hidden["critic"], rs.obs, *life)
             hidden = {"actor": h_actor, "critic": h_critic}
         else:
-            logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
             hidden = {}
-        policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
-        sample = lambda k, obs, mask: sample_categorical(k, policy)
-        action = live_actions(sample, k_act, rs.obs, rs.action_mask, rs.active)
+        if own_policy:  # MAT: the agents' actions one after another
+            action, logits = algo.act(rs.params["critic"], k_act, rs.obs, rs.action_mask, rs.active)
+            policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U], each given the actions before
+        else:
+            if not recurrent:
+                logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
+            policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
+            sample = lambda k, obs, mask: sample_categorical(k, policy)
+            action = live_actions(sample, k_act, rs.obs, rs.action_mask, rs.active)
         log_prob, _ = log_prob_and_entropy(logits, action)
         env_state, ts = env.step_batch(k_env, rs.env_state, action)
         transition = Trajectory(
@@ -313,7 +322,12 @@ def make_trainer(config: TrainConfig) -> Trainer:
 
     def loss_fn(params, batch: Trajectory, targets, advantage, hp: HParams):
         """The loss on a minibatch of env-steps ``[M, ...]``."""
-        logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
+        if own_policy:  # MAT: one teacher-forced pass given the actions taken
+            logits = algo.policy_logits(
+                params["critic"], batch.obs, batch.action_mask, batch.active, batch.action
+            )
+        else:
+            logits = actor.apply(params["actor"], batch.obs, batch.action_mask)
         return loss_of(params, batch, logits, batch, targets, advantage, hp)
 
     def sequence_loss_fn(params, batch: Trajectory, targets, advantage, hidden, hp: HParams):
@@ -558,7 +572,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         config,
         env,
         algo,
-        actor,
+        algo if own_policy else actor,  # MAT's policy is its algorithm's network
         init,
         update,
         run_chunk,

@@ -44,3 +44,37 @@ def test_an_agent_sees_the_actions_of_the_live_agents_before_it_only():
             assert np.all(diff[i + 1 :][later] > 0)  # the live agents after it see it
         else:
             np.testing.assert_array_equal(diff, 0.0)  # an empty slot's token carries nothing
+
+
+def test_mat_in_the_trainer_acts_and_learns_through_the_same_pass():
+    """``--algo mat`` on Baton Pass (agents come and go): the rollout's
+    log-probabilities of the actions taken equal the teacher-forced pass's on the
+    same parameters, and an update gives finite metrics."""
+    from conftest import TINY
+
+    from mapoca_jax.algos.losses import log_prob_and_entropy
+    from mapoca_jax.config import TrainConfig
+    from mapoca_jax.trainer import make_trainer
+
+    config = TrainConfig(env="baton_pass", algo="mat", **{**TINY, "layers": 1})
+    trainer = make_trainer(config)
+    hp = config.hparams()
+    state = jax.jit(trainer.init)(jax.random.key(0), hp)
+    assert state.params["actor"] == {}
+    _, traj, _ = jax.jit(trainer.rollout)(state)
+    logits = trainer.algo.policy_logits(
+        state.params["critic"], traj.obs, traj.action_mask, traj.active, traj.action
+    )
+    log_prob, _ = log_prob_and_entropy(logits, traj.action)
+    live = np.asarray(traj.active)
+    assert live.any() and not live.all()
+    np.testing.assert_allclose(np.asarray(log_prob)[live], np.asarray(traj.log_prob)[live], atol=1e-4)
+    _, metrics = jax.jit(trainer.update)(state, hp)
+    assert all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
+
+
+def test_mat_refuses_what_it_cannot_do_in_one_line(capsys):
+    from training_processes import train_fails_with
+
+    train_fails_with(capsys, ["--algo", "mat", "--no-share-actor"], "one network for every agent")
+    train_fails_with(capsys, ["--algo", "mat", "--memory", "gru"], "does not yet work with memory")

@@ -7,7 +7,8 @@ update of ``name`` reports.
 Each algorithm is one module with its critic, targets and loss (equations in
 its docstring) that registers itself (:func:`base.register`): ``mapoca``,
 ``mapoca_absorbing`` (``absorbing.py``), ``coma``, ``ippo``, ``mappo``, ``happo``
-(MAPPO's critic, with the sequential actor update of the trainer). Every
+and ``hatrpo`` (MAPPO's critic, with the trainer's sequential actor update),
+``mat`` (its own network is the policy: centralised, autoregressive). Every
 module of this package is imported here, so a new algorithm is one new module.
 The interface is :class:`base.Algorithm`; the shared loss pieces are in
 :mod:`losses`.

@@ -97,6 +97,11 @@ class Algorithm(NamedTuple):
         critic apart with its own optimiser: ``"clip"`` PPO's clipped epochs
         (HAPPO, :mod:`happo`), ``"trust_region"`` one KL-constrained natural step
         (HATRPO, :mod:`hatrpo`).
+    ``act(critic_params, key, obs, action_mask, active, greedy) -> (actions, logits)``
+    and ``policy_logits(critic_params, obs, action_mask, active, actions) -> logits``
+        an algorithm whose own network is the policy (MAT, :mod:`mat`: centralised
+        and autoregressive) acts and is trained through these, on its critic
+        parameters; the trainer's actor is then unused. None for the others.
     """
 
     name: str
@@ -105,6 +110,8 @@ class Algorithm(NamedTuple):
     targets: Callable
     critic_loss: Callable
     sequential: str = ""
+    act: Callable | None = None
+    policy_logits: Callable | None = None
 
 
 def checked_targets(targets: Callable) -> Callable:

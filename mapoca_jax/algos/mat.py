@@ -1,0 +1,75 @@
+"""MAT: the Multi-Agent Transformer (Wen et al. 2022), masked to the live agents.
+
+One network (``networks.MultiAgentTransformer``) is both the policy and the value:
+an encoder over the live agents' observations gives a representation and a value
+per agent, and a decoder picks the agents' actions one after another, agent ``i``
+conditioned on the encoder's representations and on the actions of the live agents
+in the slots before it (``networks.mat_act``). Execution is centralised, unlike
+every other algorithm here: an agent's action depends on every live agent's
+observation and on the earlier agents' actions. The trainer's actor is unused; the
+network's parameters are the algorithm's (``critic``) parameters and the shared
+encoder learns from both losses.
+
+Value: the mean of the live agents' per-token values, ``V(s_t) = mean_{i live}
+v_i(s_t)``, in the units of MAPPO's value normaliser (:mod:`mappo`); targets and
+advantages are MAPPO's (the group lambda-return, ``A_t = G_t - V(s_t)`` for every
+live agent; MAT trains each token's value towards the return, the mean here is
+the value of the team). Policy: PPO's clipped surrogate on the per-agent ratios of
+the teacher-forced pass (the decoder given the actions taken, one pass), as MAT
+trains; the slot order is fixed (slot 0 first).
+
+Dead or absent agents are masked out of the encoder's attention and of the
+decoder's (their tokens carry nothing), and take action 0.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from mapoca_jax.algos import losses, mappo
+from mapoca_jax.algos.base import Algorithm, Trajectory, register
+from mapoca_jax.networks import MultiAgentTransformer, mat_act
+
+
+def make(env, config) -> Algorithm:
+    net = MultiAgentTransformer(
+        env.num_actions, hidden=config.hidden, layers=config.layers, heads=config.heads
+    )
+    targets = mappo.make(env, config).targets  # reads only the values and the normaliser
+
+    def token_value(params, obs, active):
+        """The normalised team value ``[...]``: the mean over the live tokens."""
+        _, v = net.apply(params["net"], obs, active, method="encode")  # [..., A]
+        return jnp.sum(jnp.where(active, v, 0.0), -1) / jnp.maximum(jnp.sum(active, -1), 1)
+
+    def value(params, obs, active):
+        mu, sigma = mappo.value_norm_stats(params["value_norm"])
+        return mu + sigma * token_value(params, obs, active)
+
+    def init(key, obs, actions, active):
+        mask = jnp.ones(obs.shape[:-1] + (env.num_actions,), bool)
+        return {"net": net.init(key, obs, mask, active, actions), "value_norm": mappo.value_norm_init()}
+
+    def rollout(params, obs, actions, active, spawned, next_obs, next_active, next_spawned, policy):
+        return {"value": value(params, obs, active), "next_value": value(params, next_obs, next_active)}
+
+    def critic_loss(params, batch: Trajectory, tgt, hp):
+        mu, sigma = mappo.value_norm_stats(jax.lax.stop_gradient(params["value_norm"]))
+        target = (tgt["group_return"] - mu) / sigma
+        value_loss = losses.group_value_loss(
+            target, token_value(params, batch.obs, batch.active), batch.active
+        )
+        return hp.vf_coef * value_loss, {"value_loss": value_loss}
+
+    def act(params, key, obs, action_mask, active, greedy=False):
+        actions, logits, _ = mat_act(net, params["net"], key, obs, action_mask, active, greedy)
+        return actions, logits
+
+    def policy_logits(params, obs, action_mask, active, actions):
+        return net.apply(params["net"], obs, action_mask, active, actions)[0]
+
+    return Algorithm("mat", init, rollout, targets, critic_loss, act=act, policy_logits=policy_logits)
+
+
+register("mat", make, metrics=("value_loss",))
