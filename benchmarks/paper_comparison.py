@@ -85,6 +85,7 @@ LABELS = {
     "mappo": "MAPPO",
     "happo": "HAPPO",
     "hatrpo": "HATRPO",
+    "mat": "MAT",
 }
 # The reference a run should reach: (column, threshold, text).
 REFERENCE = {
