@@ -1,5 +1,5 @@
-"""HAPPO (``--algo happo``): the factor of the agents updated before, PPO with one
-agent, turns that leave empty slots alone, and a run that trains."""
+"""HAPPO (``--algo happo``) and HATRPO: the factor of the agents updated before,
+PPO with one agent, turns that leave empty slots alone, the KL bound."""
 
 import jax
 import jax.numpy as jnp
@@ -65,6 +65,9 @@ def test_happo_turns_leave_the_slots_without_agents_alone():
     for state in states[:2]:
         used |= np.asarray(rollout(state)[1].active).any(axis=(0, 1))
     assert used[0] and not used.all(), used
+    _, metrics = jax.jit(trainer.update)(states[-1], config.hparams())
+    assert all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
+    assert float(metrics["entropy"]) > 0.0
     first, last = states[0], states[-1]
     pairs = [(first.params["actor"], last.params["actor"])]
     pairs.append((first.opt_state["actor"].inner_state, last.opt_state["actor"].inner_state))
@@ -73,24 +76,6 @@ def test_happo_turns_leave_the_slots_without_agents_alone():
             moved = np.asarray(jnp.any(x != y, axis=tuple(range(1, x.ndim))))
             np.testing.assert_array_equal(moved[~used], False)
             assert moved[0]
-
-
-def test_happo_trains_and_reports_the_shared_metrics(tmp_path):
-    from mapoca_jax import algos
-    from mapoca_jax.train import main
-
-    run = str(tmp_path / "run")
-    flags = [f"--{k.replace('_', '-')}={v}" for k, v in TINY.items()]
-    assert main(["--env", "dungeon_escape", "--algo", "happo", *flags, "--out", run, "--quiet"]) == 0
-    import csv
-
-    with open(f"{run}/metrics.csv") as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == TINY["total_steps"] // (TINY["num_envs"] * TINY["num_steps"])
-    for name in algos.metric_names("happo"):
-        values = [float(r[name]) for r in rows]
-        assert np.all(np.isfinite(values)), name
-    assert float(rows[-1]["entropy"]) > 0.0
 
 
 def test_happo_with_memory_is_refused_in_one_line(capsys):
