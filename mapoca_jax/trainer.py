@@ -11,8 +11,10 @@ Read top to bottom, ``make_trainer`` is the whole algorithm loop:
    live (step, agent) entries of the batch.
 3. ``update``: ``num_epochs`` x ``num_minibatches`` Adam steps on
    ``L = L_clip + L_critic - ent_coef * H``, all inside ``lax.scan``. A
-   sequential algorithm (HAPPO) instead trains its critic apart, then each
-   agent's actor in turn (``sequential_update``).
+   sequential algorithm (HAPPO, HATRPO) instead trains its critic apart, then
+   each agent's actor in turn (``sequential_update``); an algorithm whose own
+   network is the policy (MAT) acts and learns through ``algo.act`` and
+   ``algo.policy_logits`` on its critic parameters.
 
 ``make_train(config)`` returns ``train(key, hparams=None)``, the whole run as one
 pure function (``jax.jit`` it, or ``jax.vmap`` it over keys and hyperparameters).
@@ -393,7 +395,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         targets, advantage, critic_params = algo.targets(traj, hp, rs.params["critic"])
         advantage = normalize(advantage, traj.active)
         flat = jax.tree.map(lambda x: x.reshape((T * B,) + x.shape[2:]), (traj, targets, advantage))
-        batch, _, _ = flat
+        batch, _, advantage = flat  # [N, ...]
         # The epochs' minibatch orders are the joint update's, for the critic and for
         # every agent's turn (so with one agent this is PPO's update exactly).
         key, k_epochs = jax.random.split(rs.key)
@@ -434,7 +436,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
             def surrogate(own):
                 log_prob, _ = log_prob_and_entropy(logits_of(own), batch.action[:, i])
                 ratio = jnp.exp(log_prob - batch.log_prob[:, i])
-                return masked_mean(ratio * factor * flat[2][:, i], live)
+                return masked_mean(ratio * factor * advantage[:, i], live)
 
             def kl(own):
                 log_p = jax.nn.log_softmax(logits_of(own))
