@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
+from mapoca_jax.distributions import sample_categorical  # noqa: F401  (the categorical sampler, here too)
+
 if TYPE_CHECKING:
     from mapoca_jax.algos.base import Trajectory
 
@@ -75,27 +77,6 @@ def log_prob_and_entropy(logits: jax.Array, actions: jax.Array) -> tuple[jax.Arr
     chosen = jnp.take_along_axis(log_p, actions[..., None], axis=-1)[..., 0]
     entropy = -jnp.sum(jnp.exp(log_p) * log_p, axis=-1)
     return chosen, entropy
-
-
-def sample_categorical(key: jax.Array, probs: jax.Array) -> jax.Array:
-    """Actions ``[...]`` drawn from the distributions ``probs [..., U]`` (a policy,
-    ``softmax`` of the actor's logits) by inverting the CDF.
-
-    With ``c_j = p_0 + ... + p_j`` summed in order (so ``c`` never decreases and an
-    action of probability 0 adds exactly 0) and ``t = u c_{U-1}``, ``u ~ U[0, 1)``,
-    the action is the first ``j`` with ``c_j > t``: ``#{j < U-1 : c_j <= t}``. An
-    action with ``p_j = 0`` (a masked logit) is never drawn, and ``t < c_{U-1}``
-    also for ``u`` at its largest value. Same distribution as
-    ``jax.random.categorical`` (a Gumbel argmax), whose variadic argmax is the
-    slowest kernel of a small rollout step on XLA's CPU backend."""
-    cdf = [probs[..., 0]]
-    for j in range(1, probs.shape[-1]):
-        cdf.append(cdf[-1] + probs[..., j])
-    t = jax.random.uniform(key, probs.shape[:-1]) * cdf[-1]
-    action = jnp.zeros(t.shape, jnp.int32)
-    for c in cdf[:-1]:
-        action += (c <= t).astype(jnp.int32)
-    return action
 
 
 def ppo_policy_loss(

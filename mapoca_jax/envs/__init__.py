@@ -13,7 +13,7 @@ from mapoca_jax.envs import (
     push_block,  # noqa: F401  (registers its task)
     simple_spread,  # noqa: F401  (registers its task)
 )
-from mapoca_jax.envs.core import Env, TimeStep, Transition
+from mapoca_jax.envs.core import ActionSpace, Env, TimeStep, Transition
 from mapoca_jax.envs.registry import default_params, make, names, register
 
-__all__ = ["Env", "TimeStep", "Transition", "default_params", "make", "names", "register"]
+__all__ = ["ActionSpace", "Env", "TimeStep", "Transition", "default_params", "make", "names", "register"]

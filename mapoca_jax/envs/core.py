@@ -16,7 +16,14 @@ active is spawned, and at the first observation of an episode ``spawned ==
 active``.
 
     state, ts = env.reset(key)
-    state, ts = env.step(key, state, actions)      # actions: int32 [A]
+    state, ts = env.step(key, state, actions)      # actions: env.action_space's [A, ...]
+
+Actions (``env.action_space``, an :class:`ActionSpace`): a discrete task has
+``env.num_actions`` actions, ``actions int32 [A]`` and ``action_mask [A, U]``
+saying which of them each slot may take now; a continuous task has
+``env.action_dim`` and ``actions float32 [A, action_dim]`` in ``[-1, 1]``
+(``step`` clips anything outside), with ``action_mask [A, 1]`` equal to
+``active`` (a continuous action is never masked in part).
 
 ``step`` auto-resets: when an episode ends (``ts.terminated | ts.truncated``) the
 returned state and ``ts.obs`` / ``ts.active`` / ``ts.spawned`` / ``ts.action_mask``
@@ -37,6 +44,7 @@ agent created). Its parameters are a frozen dataclass validated by
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, ClassVar
 
 import chex
@@ -46,12 +54,58 @@ import numpy as np
 from flax import struct
 
 
+@dataclasses.dataclass(frozen=True)
+class ActionSpace:
+    """What one agent's action is (``env.action_space``).
+
+    ``kind="discrete"``: one of ``n`` actions, ``int32 []`` per agent, masked by
+    ``action_mask [n]``. ``kind="continuous"``: a vector of ``dim`` numbers in
+    ``[-1, 1]``, ``float32 [dim]`` per agent; its mask has one entry (the agent may
+    act). ``shape``/``dtype`` are one agent's action's, ``mask_size`` the last axis
+    of ``action_mask``."""
+
+    kind: str
+    n: int = 0
+    dim: int = 0
+
+    def __post_init__(self) -> None:
+        ok = (self.kind == "discrete" and self.n >= 1 and self.dim == 0) or (
+            self.kind == "continuous" and self.dim >= 1 and self.n == 0
+        )
+        if not ok:
+            raise ValueError(f"invalid action space {self}: discrete needs n >= 1, continuous dim >= 1")
+
+    @property
+    def discrete(self) -> bool:
+        return self.kind == "discrete"
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return () if self.discrete else (self.dim,)
+
+    @property
+    def dtype(self) -> Any:
+        return jnp.int32 if self.discrete else jnp.float32
+
+    @property
+    def mask_size(self) -> int:
+        return self.n if self.discrete else 1
+
+    def zeros(self, batch: tuple[int, ...]) -> jax.Array:
+        """No-op actions ``[*batch, *shape]`` (what an empty slot holds)."""
+        return jnp.zeros((*batch, *self.shape), self.dtype)
+
+    def __str__(self) -> str:
+        return f"{self.n} discrete actions" if self.discrete else f"continuous actions of size {self.dim}"
+
+
 @struct.dataclass
 class TimeStep:
     """What one call of ``reset`` or ``step`` returns beside the state.
 
-    Shapes for ``A`` slots, observation size ``D`` and ``U`` actions:
-    obs ``[A, D] f32``, active ``[A] bool``, action_mask ``[A, U] bool``,
+    Shapes for ``A`` slots, observation size ``D`` and ``U`` actions (``U = 1``
+    for a continuous task): obs ``[A, D] f32``, active ``[A] bool``, action_mask
+    ``[A, U] bool``,
     reward ``[A] f32`` (individual rewards of the agents that acted),
     group_reward ``[] f32``, terminated ``[] bool``, truncated ``[] bool``,
     spawned ``[A] bool`` (slot i's agent in ``obs`` is new: created by this step,
@@ -100,7 +154,8 @@ class Env:
     """Base class of every task (the only level of inheritance in the package).
 
     Subclasses set ``params`` (a frozen dataclass with at least ``max_steps``),
-    ``num_agents``, ``obs_dim`` and ``num_actions``, keep the episode's step count
+    ``num_agents``, ``obs_dim`` and either ``num_actions`` (discrete actions) or
+    ``action_dim`` (continuous ones, in ``[-1, 1]``), keep the episode's step count
     in ``state.time``, and implement ``_reset``, ``_transition`` and ``_observe``.
     ``info_keys`` names the scalar entries of ``info`` (always present, also at
     reset, so that every TimeStep has the same structure).
@@ -115,7 +170,8 @@ class Env:
     # -- to be written by each task -------------------------------------------------
     num_agents: int
     obs_dim: int
-    num_actions: int
+    num_actions: int  # a discrete task's number of actions
+    action_dim: int = 0  # a continuous task's action size (0: the task is discrete)
 
     def _reset(self, key: jax.Array) -> Any:
         raise NotImplementedError
@@ -130,6 +186,13 @@ class Env:
     @property
     def max_steps(self) -> int:
         return int(self.params.max_steps)
+
+    @property
+    def action_space(self) -> ActionSpace:
+        """One agent's action (:class:`ActionSpace`)."""
+        if self.action_dim:
+            return ActionSpace("continuous", dim=int(self.action_dim))
+        return ActionSpace("discrete", n=int(self.num_actions))
 
     def reset(self, key: jax.Array) -> tuple[Any, TimeStep]:
         """Start an episode: ``(state, ts)`` with zero rewards and no episode end;
@@ -186,7 +249,11 @@ class Env:
         """One step without the auto-reset: the state and observation stay those of
         the episode, also when it ends (``ts.obs == ts.final_obs``, ``ts.spawned ==
         ts.final_spawned``: the agents this step created)."""
-        actions = jnp.asarray(actions, jnp.int32)
+        space = self.action_space
+        actions = jnp.asarray(actions, space.dtype)
+        if not space.discrete:  # the contract's range, whatever the policy sampled
+            actions = jnp.clip(actions, -1.0, 1.0)
+        chex.assert_shape(actions, (self.num_agents, *space.shape))
         tr = self._transition(key, state, actions)
         terminated = jnp.asarray(tr.terminated, bool)
         truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= self.max_steps)) & ~terminated
@@ -219,7 +286,7 @@ class Env:
 
     def _check_shapes(self, ts: TimeStep) -> None:
         # The slot contract's shapes, checked when traced (no cost in the compiled step).
-        A, D, U = self.num_agents, self.obs_dim, self.num_actions
+        A, D, U = self.num_agents, self.obs_dim, self.action_space.mask_size
         chex.assert_shape((ts.obs, ts.final_obs), (A, D))
         chex.assert_shape((ts.active, ts.spawned, ts.reward, ts.final_active, ts.final_spawned), (A,))
         chex.assert_shape(ts.action_mask, (A, U))

@@ -49,7 +49,9 @@ class FrameStack(core.Env):
         self.env, self.frames = env, frames
         self.name = env.name
         self.info_keys = env.info_keys
-        self.num_agents, self.num_actions = env.num_agents, env.num_actions
+        self.num_agents, self.action_dim = env.num_agents, env.action_dim
+        if not env.action_dim:
+            self.num_actions = env.num_actions
         self.obs_dim = frames * env.obs_dim
 
     def _push(self, frames: jax.Array, inner: object, new: jax.Array) -> jax.Array:
