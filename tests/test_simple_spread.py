@@ -31,7 +31,10 @@ def _rollout_fn(params, num_envs: int, steps: int):
 
         def body(state, key):
             k_act, k_env = jax.random.split(key)
-            actions = jax.random.randint(k_act, (num_envs, env.num_agents), 0, env.num_actions)
+            if env.action_dim:  # partly outside [-1, 1]: step clips
+                actions = jax.random.uniform(k_act, (num_envs, env.num_agents, 2), minval=-1.5, maxval=1.5)
+            else:
+                actions = jax.random.randint(k_act, (num_envs, env.num_agents), 0, env.num_actions)
             state, ts = jax.vmap(env.step)(jax.random.split(k_env, num_envs), state, actions)
             return state, (ts, state.time)
 
@@ -92,10 +95,11 @@ def test_shapes_and_dtypes_under_jit_and_vmap():
 @given(
     num_agents=st.sampled_from([1, 3, 5]),
     local_ratio=st.sampled_from([0.0, 0.5, 1.0]),
+    action_type=st.sampled_from(ss.ACTION_TYPES),
     seed=st.integers(0, 2**31 - 1),
 )
-def test_rollout_properties(num_agents, local_ratio, seed):
-    env = envs.make("simple_spread", num_agents=num_agents, local_ratio=local_ratio)
+def test_rollout_properties(num_agents, local_ratio, action_type, seed):
+    env = envs.make("simple_spread", num_agents=num_agents, local_ratio=local_ratio, action_type=action_type)
     T, B = 60, 16
     ts0, ts, time = _rollout(env, jax.random.PRNGKey(seed), B, T)
     obs, final_obs = np.asarray(ts.obs), np.asarray(ts.final_obs)
@@ -231,3 +235,28 @@ def test_landmark_distance_converts_the_team_reward_to_the_sum_over_agents():
         distance = float(ts.info["landmark_distance"])
         assert distance > 0
         np.testing.assert_allclose(per_agent.sum(), team - (N - 1) * (1 - ratio) * distance, rtol=1e-5)
+
+
+def test_continuous_actions_are_clipped_force_directions():
+    env = envs.make("simple_spread", num_agents=3, action_type="continuous")
+    space = env.action_space
+    assert (space.kind, space.dim, env.action_dim) == ("continuous", 2, 2)
+    assert not hasattr(env, "num_actions")
+    state = ss.SpreadState(  # agents far apart: no contact force
+        agent_pos=jnp.array([[-2.0, 0.0], [0.0, 2.0], [2.0, 0.0]]),
+        agent_vel=jnp.zeros((3, 2)),
+        landmark_pos=jnp.zeros((3, 2)),
+        time=jnp.zeros((), jnp.int32),
+    )
+    actions = jnp.array([[3.0, -0.4], [-1.5, 7.0], [0.25, -1.0]])
+    step = jax.jit(env.step)
+    s_out, ts = step(jax.random.PRNGKey(0), state, actions)
+    s_clip, _ = step(jax.random.PRNGKey(0), state, jnp.clip(actions, -1.0, 1.0))
+    # the force is 5 * clip(a): from rest, v <- 5 * clip(a) * dt
+    clipped = np.array([[1.0, -0.4], [-1.0, 1.0], [0.25, -1.0]])
+    np.testing.assert_allclose(np.asarray(s_out.agent_vel), 0.5 * clipped, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(s_out.agent_vel), np.asarray(s_clip.agent_vel))
+    assert ts.action_mask.shape == (3, 1) and bool(jnp.all(ts.action_mask))
+    assert ts.obs.shape == (3, env.obs_dim)
+    with pytest.raises(ValueError, match="action_type must be one of 'discrete', 'continuous'"):
+        envs.make("simple_spread", action_type="box")

@@ -3,8 +3,11 @@
 Skipped unless ``jaxmarl`` is installed. The same state and actions must give the
 same next state (positions, velocities), observations and per-agent rewards
 (ours: ``reward[i] + group_reward``) to 1e-5, over thousands of random states and
-over whole episodes. The one intended difference is the episode length: JaxMARL
-tests ``step >= 25`` before incrementing, so it ends after 26 steps, ours after 25.
+over whole episodes, with either action type: discrete actions as they are, and
+our continuous action ``a`` (drawn partly outside ``[-1, 1]^2``, which our step
+clips) as JaxMARL's ``(0, relu(-a_x), relu(a_x), relu(-a_y), relu(a_y))`` of the
+clipped ``a``. The one intended difference is the episode length: JaxMARL tests
+``step >= 25`` before incrementing, so it ends after 26 steps, ours after 25.
 """
 
 from __future__ import annotations
@@ -20,12 +23,37 @@ from mapoca_jax import envs  # noqa: E402
 from mapoca_jax.envs.simple_spread import SpreadState  # noqa: E402
 
 ATOL = 1e-5
+JAXMARL_ACTION_TYPE = {"discrete": "Discrete", "continuous": "Continuous"}
 
 
-def _envs(n: int):
-    ours = envs.make("simple_spread", num_agents=n)
-    theirs = jaxmarl.make("MPE_simple_spread_v3", num_agents=n, num_landmarks=n)
+def _envs(n: int, action_type: str = "discrete"):
+    ours = envs.make("simple_spread", num_agents=n, action_type=action_type)
+    theirs = jaxmarl.make(
+        "MPE_simple_spread_v3",
+        num_agents=n,
+        num_landmarks=n,
+        action_type=JAXMARL_ACTION_TYPE[action_type],
+    )
     return ours, theirs
+
+
+def _random_actions(ours, key, shape: tuple[int, ...]) -> jax.Array:
+    """Uniform actions ``[*shape]`` (discrete) or ``[*shape, 2]`` in ``[-1.5, 1.5]``
+    (continuous: a third of the components outside ``[-1, 1]``, for the clip)."""
+    if ours.action_dim:
+        return jax.random.uniform(key, (*shape, ours.action_dim), minval=-1.5, maxval=1.5)
+    return jax.random.randint(key, shape, 0, ours.num_actions)
+
+
+def _jaxmarl_actions(actions: jax.Array) -> jax.Array:
+    """Our actions ``[N]`` or ``[N, 2]`` as JaxMARL's: a discrete one as it is; a
+    continuous ``a``, clipped as our step clips it, as the 5 numbers (no-op, -x,
+    +x, -y, +y) ``(0, relu(-a_x), relu(a_x), relu(-a_y), relu(a_y))``."""
+    if actions.ndim == 1:
+        return actions
+    a = jnp.clip(actions, -1.0, 1.0)
+    push = jnp.stack([-a[:, 0], a[:, 0], -a[:, 1], a[:, 1]], axis=-1)
+    return jnp.concatenate([jnp.zeros_like(a[:, :1]), jax.nn.relu(push)], axis=-1)
 
 
 def _to_ours(st, n: int) -> SpreadState:
@@ -55,6 +83,7 @@ def _random_jaxmarl_state(theirs, key, n: int):
 
 
 def _their_step(theirs, key, st, actions):
+    actions = _jaxmarl_actions(actions)
     acts = {a: actions[i] for i, a in enumerate(theirs.agents)}
     obs, st, rew, dones, _ = theirs.step_env(key, st, acts)
     return (
@@ -88,7 +117,7 @@ def test_one_step_matches_on_random_states(n):
     def one(key):
         k_state, k_act, k_ours, k_theirs = jax.random.split(key, 4)
         st = _random_jaxmarl_state(theirs, k_state, n)
-        actions = jax.random.randint(k_act, (n,), 0, 5)
+        actions = _random_actions(ours, k_act, (n,))
         st2, obs, rew, done = _their_step(theirs, k_theirs, st, actions)
         state2, ts = ours.step(k_ours, _to_ours(st, n), actions)
         return st2, obs, rew, done, state2, ts
@@ -106,18 +135,18 @@ def test_one_step_matches_on_random_states(n):
     _close(ts.reward + ts.group_reward[:, None], rew, "per-agent reward")
 
 
-@pytest.mark.parametrize("n", [3, 4])
-def test_episodes_match(n):
+@pytest.mark.parametrize(("n", "action_type"), [(3, "discrete"), (4, "discrete"), (3, "continuous")])
+def test_episodes_match(n, action_type):
     """25-step episodes from the same key and actions; JaxMARL's 26th step is not
     compared (ours has already truncated and reset by then)."""
-    ours, theirs = _envs(n)
+    ours, theirs = _envs(n, action_type)
     batch, horizon = 1024, ours.max_steps
 
     def episode(key):
         k_reset, k_act, k_steps = jax.random.split(key, 3)
         _, st = theirs.reset(k_reset)
         state, _ = ours.reset(k_reset)
-        actions = jax.random.randint(k_act, (horizon, n), 0, 5)
+        actions = _random_actions(ours, k_act, (horizon, n))
 
         def body(carry, xs):
             st, state = carry
@@ -135,6 +164,9 @@ def test_episodes_match(n):
 
     outs = jax.jit(jax.vmap(episode))(jax.random.split(jax.random.PRNGKey(11), batch))
     pos, vel, obs, rew, done, final_obs, reward, group, our_pos, our_vel, truncated, terminated, done26 = outs
+    # the free-running episodes do exercise the contact forces: about half of them
+    # have a collision (what makes an individual reward negative)
+    assert float(jnp.mean(jnp.any(reward < 0, axis=(1, 2)))) > 0.3
     _close(final_obs, obs, "obs over the episode")
     _close(reward + group[..., None], rew, "rewards over the episode")
     _close(our_pos[:, :-1], pos[:, :-1], "positions before the last step")

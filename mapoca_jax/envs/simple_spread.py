@@ -2,8 +2,9 @@
 
 The cooperative navigation task of the multi-agent particle environments (Lowe et
 al. 2017; PettingZoo ``simple_spread_v3``), written to match JaxMARL's
-``MPE_simple_spread_v3`` step for step (same state and actions give the same next
-state, observations and per-agent rewards to float32 rounding; see
+``MPE_simple_spread_v3`` step for step, with either of its action types (same
+state and actions give the same next state, observations and per-agent rewards
+to float32 rounding; a continuous action as mapped under Actions; see
 ``tests/test_simple_spread_parity.py``).
 
 World
@@ -12,7 +13,8 @@ World
     every agent and landmark is placed uniformly in ``[-1, 1]^2``, velocities 0.
 
 Physics, per step (dt 0.1, damping 0.25, contact force 100, contact margin 1e-3)
-    1. Action force ``u_i = 5 * move(a_i)`` (the MPE's sensitivity / accel 5).
+    1. Action force ``u_i = 5 * move(a_i)``, or ``5 * a_i`` for continuous
+       actions (the MPE's sensitivity / accel 5; see Actions).
     2. Contact force between every pair of agents ``i != j`` (soft penetration):
        ``f_ij = 100 * (p_i - p_j) / d_ij * k * softplus(-(d_ij - 0.3) / k)`` with
        ``k = 1e-3``, ``d_ij = |p_i - p_j|``; ``F_i = u_i + sum_j f_ij``.
@@ -36,8 +38,9 @@ Rewards (computed on the state after the step)
     Bounds: ``reward[i]`` is a multiple of ``-local_ratio`` in ``[-local_ratio
     (N - 1), 0]``; ``group_reward`` is in ``[-(1 - local_ratio) L D, 0]`` with
     ``D = 2 sqrt(2) + max_steps dt v_max`` the largest agent-landmark distance an
-    episode can reach and ``v_max = (5 + (N - 1) 100 (0.3 + k log 2)) dt /
-    damping`` the largest speed (:func:`reward_bounds` computes them).
+    episode can reach and ``v_max = (5 s + (N - 1) 100 (0.3 + k log 2)) dt /
+    damping`` the largest speed, with ``s = max |u_i| / 5`` (1, or ``sqrt(2)`` for
+    continuous actions) (:func:`reward_bounds` computes them).
 
 Episode
     Never terminates; truncated after ``max_steps`` (25) steps, like PettingZoo's
@@ -55,7 +58,21 @@ Observation of agent ``i`` (``obs_dim = 4 + 2 L + 4 (N - 1)``: 18 for N = L = 3)
     This is the reference's layout exactly. It sees the full world state (the MPE
     task is fully observed), unlike the paper's other tasks.
 
-Actions: 5 (no-op, -x, +x, -y, +y), all always allowed; all agents always active.
+Actions (``action_type``; all agents always active)
+    ``"discrete"``: 5 actions (no-op, -x, +x, -y, +y), ``move(a)`` the unit push
+    ``(0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)``; all always allowed
+    (``action_mask [N, 5]`` all true).
+    ``"continuous"``: ``action_dim = 2``, ``a_i = (a_x, a_y)`` in ``[-1, 1]^2``
+    (``step`` clips it there), the force direction: ``u_i = 5 a_i``
+    (``action_mask [N, 1]`` all true). JaxMARL's continuous action is 5 numbers
+    ``b`` in ``[0, 1]^5`` (no-op, -x, +x, -y, +y; indexed from 0) with ``u = 5
+    (b_2 - b_1, b_4 - b_3)``. Our ``a`` is its ``b = (0, relu(-a_x), relu(a_x),
+    relu(-a_y), relu(a_y))``, which gives the same force bit for bit, and every
+    force its box gives is one of ours (``b_2 - b_1`` and ``b_4 - b_3`` lie in
+    ``[-1, 1]``): both reach exactly the forces ``5 [-1, 1]^2``. Two numbers
+    rather than five because only the force acts on the world: the no-op and the
+    second push along each axis add three dimensions for a policy to explore
+    that reach no other force.
 
 Info (scalars, on the state after the step)
     ``success``: 1 when every landmark has an agent within ``cover_radius`` (0.1,
@@ -70,7 +87,8 @@ Info (scalars, on the state after the step)
 
 Parameters (``envs.make("simple_spread", **overrides)``)
     num_agents (3), num_landmarks (0: as many as agents), local_ratio (0.5),
-    cover_radius (0.1), max_steps (25).
+    cover_radius (0.1), max_steps (25), action_type ("discrete" or
+    "continuous").
 """
 
 from __future__ import annotations
@@ -99,6 +117,7 @@ DIM_C = 2  # width of the (silent) communication channel in the observation
 
 # no-op, -x, +x, -y, +y (JaxMARL's and PettingZoo's discrete action order).
 MOVES = np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]], np.float32)
+ACTION_TYPES = ("discrete", "continuous")
 
 
 def _move(actions: jax.Array) -> jax.Array:
@@ -123,6 +142,7 @@ class SpreadParams:
     local_ratio: float = 0.5
     cover_radius: float = 0.1
     max_steps: int = 25
+    action_type: str = "discrete"  # or "continuous" (see the module docstring)
 
     def validate(self) -> None:
         core.require(self.num_agents >= 1, f"num_agents must be >= 1, got {self.num_agents}")
@@ -130,6 +150,10 @@ class SpreadParams:
         core.require(0.0 <= self.local_ratio <= 1.0, f"local_ratio must be in [0, 1], got {self.local_ratio}")
         core.require(self.cover_radius > 0.0, f"cover_radius must be > 0, got {self.cover_radius}")
         core.require(self.max_steps >= 1, f"max_steps must be >= 1, got {self.max_steps}")
+        core.require(
+            self.action_type in ACTION_TYPES,
+            f"action_type must be one of {', '.join(map(repr, ACTION_TYPES))}, got {self.action_type!r}",
+        )
 
 
 @struct.dataclass
@@ -146,7 +170,8 @@ def reward_bounds(params: SpreadParams) -> tuple[float, float]:
     n = params.num_agents
     n_land = params.num_landmarks or n
     max_penetration = 2 * AGENT_RADIUS + CONTACT_MARGIN * math.log(2.0)
-    v_max = (ACCEL + (n - 1) * CONTACT_FORCE * max_penetration) * DT / DAMPING
+    push = math.sqrt(2.0) if params.action_type == "continuous" else 1.0  # max |u_i| / ACCEL
+    v_max = (ACCEL * push + (n - 1) * CONTACT_FORCE * max_penetration) * DT / DAMPING
     reach = 2.0 * math.sqrt(2.0) + params.max_steps * DT * v_max
     return -(1.0 - params.local_ratio) * n_land * reach, -params.local_ratio * (n - 1)
 
@@ -160,7 +185,10 @@ class SimpleSpread(core.Env):
         n = params.num_agents
         self.num_agents = n
         self.num_landmarks = params.num_landmarks or n
-        self.num_actions = 5
+        if params.action_type == "continuous":
+            self.action_dim = 2  # the force direction, in [-1, 1]^2
+        else:
+            self.num_actions = 5
         self.obs_dim = 4 + 2 * self.num_landmarks + 4 * (n - 1)
 
     # -- reset ---------------------------------------------------------------------
@@ -190,7 +218,8 @@ class SimpleSpread(core.Env):
         dist = jnp.sqrt(jnp.sum(jnp.square(delta), axis=-1))
         penetration = jnp.logaddexp(0.0, -(dist - 2 * AGENT_RADIUS) / k) * k
         pair = CONTACT_FORCE * delta / dist[..., None] * penetration[..., None]
-        force = _move(actions) * ACCEL + jnp.sum(pair, axis=1)
+        push = actions if self.action_dim else _move(actions)  # [N, 2]; core clipped a continuous one
+        force = push * ACCEL + jnp.sum(pair, axis=1)
         # 3. integration (position with the old velocity, as JaxMARL)
         pos = s.agent_pos + s.agent_vel * DT
         vel = s.agent_vel * (1.0 - DAMPING) + force / MASS * DT
@@ -236,7 +265,7 @@ class SimpleSpread(core.Env):
             ],
             axis=-1,
         )
-        return obs, jnp.ones((n,), bool), jnp.ones((n, self.num_actions), bool)
+        return obs, jnp.ones((n,), bool), jnp.ones((n, self.action_space.mask_size), bool)
 
     # -- rendering -----------------------------------------------------------------
     def render(self, state: SpreadState, size: int = 400) -> np.ndarray:
