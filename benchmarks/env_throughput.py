@@ -13,7 +13,11 @@ row timed in turn within each repetition so that a ratio sees the same load.
 ``simple_spread`` is also measured against JaxMARL's ``MPE_simple_spread_v3``
 (its ``step``, auto-reset included) in the same run, at the same batch sizes, with
 the same uniform random actions and checksum, and reported as a ratio; those
-columns are left out when ``jaxmarl`` is not installed.
+columns are left out when ``jaxmarl`` is not installed. ``--continuous`` adds the
+rows of ``simple_spread`` with ``action_type="continuous"`` against JaxMARL's with
+``action_type="Continuous"``, each with uniform actions in its own box (ours
+``[-1, 1]^2``, JaxMARL's ``[0, 1]^5``), e.g. ``--envs simple_spread --continuous``
+for the two action types side by side.
 
 ``--breakdown`` adds, per environment, the throughput of the same step without
 the auto-reset of ``core.Env.step`` (``_transition`` + observation only), to show
@@ -23,6 +27,11 @@ the trainer steps with).
 
     python benchmarks/env_throughput.py                       # all envs, 1/64/1024/4096
     python benchmarks/env_throughput.py --num-envs 4096 --steps 200 --reps 7 --out table.md
+    python benchmarks/env_throughput.py --envs ant_push --num-envs 1 64 1024 --steps 16 --reps 3
+
+``--envs`` also takes the tasks of ``envs.registry.optional_names()`` (e.g. ``ant_push``,
+which needs brax: ``pip install -e '.[brax]'``), which the default list leaves out; a
+continuous task's random actions are uniform in ``[-1, 1]``.
 """
 
 from __future__ import annotations
@@ -49,9 +58,12 @@ def import_all_envs() -> None:
         importlib.import_module(f"{envs.__name__}.{info.name}")
 
 
-def sample_actions(key: jax.Array, mask: jax.Array) -> jax.Array:
-    """``[B, A]`` uniform actions over all ``U``; a masked one becomes the lowest allowed."""
+def sample_actions(key: jax.Array, mask: jax.Array, space: envs.ActionSpace | None = None) -> jax.Array:
+    """``[B, A]`` uniform actions over all ``U``; a masked one becomes the lowest allowed.
+    A continuous ``space``: ``[B, A, dim]`` uniform in ``[-1, 1]``."""
     B, A, U = mask.shape
+    if space is not None and not space.discrete:
+        return jax.random.uniform(key, (B, A, space.dim), minval=-1.0, maxval=1.0)
     actions = jax.random.randint(key, (B, A), 0, U)
     allowed = jnp.take_along_axis(mask, actions[..., None], axis=-1)[..., 0]
     return jnp.where(allowed, actions, jnp.argmax(mask, axis=-1)).astype(jnp.int32)
@@ -62,7 +74,7 @@ def _no_reset_step(env: envs.Env):
     is computed (the state simply runs on past the time limit)."""
 
     def step(key, state, actions):
-        tr = env._transition(key, state, jnp.asarray(actions, jnp.int32))
+        tr = env._transition(key, state, jnp.asarray(actions, env.action_space.dtype))
         truncated = (jnp.asarray(tr.truncated, bool) | (tr.state.time >= env.max_steps)) & ~tr.terminated
         obs, active, mask = env._observe_masked(tr.state)
         spawned = jnp.zeros_like(active) if tr.spawned is None else tr.spawned & active
@@ -100,7 +112,7 @@ def ours_program(
         def body(carry, key):
             state, mask, checksum = carry
             k_act, k_env = jax.random.split(key)
-            actions = sample_actions(k_act, mask)
+            actions = sample_actions(k_act, mask, env.action_space)
             state, ts = vstep(jax.random.split(k_env, num_envs), state, actions)
             checksum = (
                 checksum
@@ -119,19 +131,25 @@ def ours_program(
     return jax.jit(run, donate_argnums=(1, 2, 3)), args
 
 
-def jaxmarl_program(num_envs: int, steps: int) -> tuple[Callable, tuple]:
+def jaxmarl_program(num_envs: int, steps: int, action_type: str = "Discrete") -> tuple[Callable, tuple]:
     import jaxmarl
 
-    env = jaxmarl.make("MPE_simple_spread_v3")
+    env = jaxmarl.make("MPE_simple_spread_v3", action_type=action_type)
     agents = env.agents
-    U = env.action_space(agents[0]).n
+    space = env.action_space(agents[0])
     vstep = jax.vmap(env.step)
+
+    def sample(key):  # uniform over the action space ([0, 1]^5 for continuous actions)
+        if action_type == "Discrete":
+            return jax.random.randint(key, (num_envs, len(agents)), 0, space.n)
+        shape = (num_envs, len(agents), *space.shape)
+        return jax.random.uniform(key, shape, jnp.float32, space.low, space.high)
 
     def run(key, state, checksum):
         def body(carry, key):
             state, checksum = carry
             k_act, k_env = jax.random.split(key)
-            actions = jax.random.randint(k_act, (num_envs, len(agents)), 0, U)
+            actions = sample(k_act)
             acts = {a: actions[:, i] for i, a in enumerate(agents)}
             obs, state, rew, dones, _ = vstep(jax.random.split(k_env, num_envs), state, acts)
             checksum = (
@@ -198,6 +216,11 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--reps", type=int, default=5, help="timed calls per cell (median reported)")
     parser.add_argument("--envs", nargs="+", default=None, help="only these registered environments")
     parser.add_argument("--no-jaxmarl", action="store_true", help="skip the JaxMARL comparison")
+    parser.add_argument(
+        "--continuous",
+        action="store_true",
+        help="also simple_spread with continuous actions, against JaxMARL's",
+    )
     parser.add_argument("--breakdown", action="store_true", help="also time the step without auto-reset")
     parser.add_argument(
         "--batched", action="store_true", help="also time Env.step_batch (what the trainer steps with)"
@@ -224,16 +247,20 @@ def main(argv: list[str] | None = None) -> str:
     if have_jaxmarl:
         header += ["JaxMARL env-steps/s", "JaxMARL compile (s)", "ours / JaxMARL"]
     rows = []
-    for name in names:
-        env = envs.make(name)
+    # (row label, environment, the action_type of JaxMARL's simple_spread to compare with or None)
+    cases = [(name, envs.make(name), "Discrete" if name == "simple_spread" else None) for name in names]
+    if args.continuous:
+        continuous = envs.make("simple_spread", action_type="continuous")
+        cases.append(("simple_spread (continuous)", continuous, "Continuous"))
+    for name, env, jaxmarl_action_type in cases:
         for B in args.num_envs:
             programs = {"ours": ours_program(env, B, args.steps)}
             if args.breakdown:
                 programs["no_reset"] = ours_program(env, B, args.steps, _no_reset_step(env))
             if args.batched:
                 programs["batched"] = ours_program(env, B, args.steps, batched=True)
-            if have_jaxmarl and name == "simple_spread":
-                programs["jaxmarl"] = jaxmarl_program(B, args.steps)
+            if have_jaxmarl and jaxmarl_action_type:
+                programs["jaxmarl"] = jaxmarl_program(B, args.steps, jaxmarl_action_type)
             res = measure(programs, B, args.steps, args.reps)
             rate, comp = res["ours"]
             row = [name, str(B), _fmt_rate(rate), f"{comp:.2f}"]

@@ -5,12 +5,14 @@ bottom); ``make(name, **overrides)`` builds one, checking the overrides against 
 parameters' dataclass and calling its ``validate``;
 ``names()`` lists them. ``make("jaxmarl:NAME", **kwargs)`` wraps a JaxMARL
 environment through :mod:`mapoca_jax.envs.jaxmarl_adapter` (optional extra), the
-only adapter this module knows; :mod:`mapoca_jax.envs.core` knows none.
+only adapter this module knows; :mod:`mapoca_jax.envs.core` knows none. Tasks
+built on an optional extra (``OPTIONAL``) are imported when first asked for.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import math
 import numbers
 from collections.abc import Callable
@@ -30,6 +32,10 @@ JAXMARL_PREFIX = "jaxmarl:"
 # which the arrays of one environment would not fit in memory.
 INT32_LIMIT = 2**31 - 1
 MAX_SIZE = 1024
+# Tasks built on an optional extra (their module imports it only when the task is
+# built), imported by default_params/make when first asked for, so that importing
+# the package imports no extra; names() lists the others, optional_names() these.
+OPTIONAL = {"ant_push": "mapoca_jax.envs.ant_push"}  # brax: pip install -e '.[brax]'
 
 
 def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> None:
@@ -39,8 +45,14 @@ def register(name: str, env_cls: Callable[[Any], Env], default_params: Any) -> N
 
 def names() -> list[str]:
     """The names of the package's own environments, sorted (:func:`make` also takes
-    ``jaxmarl:NAME`` for any JaxMARL environment)."""
-    return sorted(_REGISTRY)
+    ``jaxmarl:NAME`` for any JaxMARL environment, and the tasks of
+    :func:`optional_names`)."""
+    return sorted(name for name in _REGISTRY if name not in OPTIONAL)
+
+
+def optional_names() -> list[str]:
+    """The tasks that need an optional extra (``OPTIONAL``), sorted."""
+    return sorted(OPTIONAL)
 
 
 def default_params(name: str) -> Any:
@@ -48,9 +60,11 @@ def default_params(name: str) -> Any:
         from mapoca_jax.envs import jaxmarl_adapter
 
         return jaxmarl_adapter.default_params(name[len(JAXMARL_PREFIX) :])
+    if name in OPTIONAL and name not in _REGISTRY:
+        importlib.import_module(OPTIONAL[name])  # registers the task
     if name not in _REGISTRY:
         raise ValueError(
-            f"unknown environment {name!r}; choose one of: {', '.join(names())}, "
+            f"unknown environment {name!r}; choose one of: {', '.join(names() + optional_names())}, "
             f"or {JAXMARL_PREFIX}NAME for a JaxMARL environment (e.g. {JAXMARL_PREFIX}HeuristicEnemySMAX)"
         )
     return _REGISTRY[name][1]
