@@ -29,6 +29,11 @@ marks the agents whose life begins at this observation (their memory restarts
 from zeros) and the first call's memory is ``zeros [n, H]``; ``policy.json`` gives
 ``memory`` and ``memory_size``. ONNX export is for actors without memory.
 
+A continuous actor's functions return ``f32[n, action_dim]`` in place of
+``int32[n]``: the Gaussian's mean (``greedy``) or a draw from it (``sample``),
+clipped to ``[-1, 1]`` as the environment clips it (no ONNX export);
+``policy.json`` gives ``action_space`` (``kind``, ``n``, ``dim``) for either.
+
 ``n`` is symbolic: any number of agents (or of environments times agents) in one
 call. An actor per slot (``--no-share-actor``) reads whole teams: ``obs f32[n,
 num_agents, D]`` and ``action_mask bool[n, num_agents, U]`` for ``n`` environments,
@@ -54,9 +59,9 @@ import jax
 import jax.numpy as jnp
 
 from mapoca_jax import cli, logger
-from mapoca_jax.algos.losses import sample_categorical
 from mapoca_jax.evaluate import load_actor
 from mapoca_jax.networks import RecurrentActor
+from mapoca_jax.rollout import distribution_of
 
 PLATFORMS = ("cpu", "cuda")
 FILES = ("greedy.jaxexport", "sample.jaxexport", "policy.json")
@@ -65,23 +70,33 @@ FILES = ("greedy.jaxexport", "sample.jaxexport", "policy.json")
 def actor_functions(actor: Any, actor_params: Any) -> tuple[Any, Any]:
     """``(greedy, sample)``: the actor with its parameters closed over, as the two
     functions that are exported (also what the tests compare them with)."""
+    dist = distribution_of(actor)
     if isinstance(actor, RecurrentActor):
-        return _recurrent_functions(actor, actor_params)
+        return _recurrent_functions(actor, actor_params, dist)
+    as_action = _as_action(dist)
 
     def greedy(obs: jax.Array, action_mask: jax.Array) -> jax.Array:
-        return jnp.argmax(actor.apply(actor_params, obs, action_mask), -1).astype(jnp.int32)
+        return as_action(dist.mode(actor.apply(actor_params, obs, action_mask)))
 
     def sample(key_data: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
         key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
-        probs = jax.nn.softmax(actor.apply(actor_params, obs, action_mask), -1)
-        return sample_categorical(key, probs).astype(jnp.int32)
+        return as_action(dist.sample(key, actor.apply(actor_params, obs, action_mask)))
 
     return greedy, sample
 
 
-def _recurrent_functions(actor: RecurrentActor, actor_params: Any) -> tuple[Any, Any]:
+def _as_action(dist: Any) -> Any:
+    """What an exported function returns: ``int32`` actions, or continuous ones
+    clipped to ``[-1, 1]`` (as ``envs.core`` applies them)."""
+    if dist.space.discrete:
+        return lambda a: a.astype(jnp.int32)
+    return lambda a: jnp.clip(a, -1.0, 1.0)
+
+
+def _recurrent_functions(actor: RecurrentActor, actor_params: Any, dist: Any) -> tuple[Any, Any]:
     """``actor_functions`` of a recurrent actor: one step of every given agent's
     memory (each row is a live agent) and its action."""
+    as_action = _as_action(dist)
 
     def step(obs, action_mask, start, memory):
         live = jnp.ones(start.shape, bool)
@@ -90,12 +105,12 @@ def _recurrent_functions(actor: RecurrentActor, actor_params: Any) -> tuple[Any,
 
     def greedy(obs, action_mask, start, memory):
         logits, memory = step(obs, action_mask, start, memory)
-        return jnp.argmax(logits, -1).astype(jnp.int32), memory
+        return as_action(dist.mode(logits)), memory
 
     def sample(key_data, obs, action_mask, start, memory):
         key = jax.random.wrap_key_data(key_data, impl="threefry2x32")
         logits, memory = step(obs, action_mask, start, memory)
-        return sample_categorical(key, jax.nn.softmax(logits, -1)).astype(jnp.int32), memory
+        return as_action(dist.sample(key, logits)), memory
 
     return greedy, sample
 
@@ -119,12 +134,15 @@ def export_actor(
         raise ValueError(f"--algo {trainer.config.algo} runs centralised; export is for decentralised actors")
     if onnx and not trainer.config.share_actor:
         raise ValueError("--onnx exports shared actors; this run has an actor per slot (--no-share-actor)")
+    space = env.action_space
+    if onnx and not space.discrete:
+        raise ValueError(f"--onnx exports discrete actors; this run's has {space}")
     greedy, sample = actor_functions(trainer.actor, actor_params)
     (n,) = export.symbolic_shape("n")
     per_slot = not trainer.config.share_actor
     lead = (n, env.num_agents) if per_slot else (n,)  # an actor per slot reads whole teams
     obs = jax.ShapeDtypeStruct((*lead, env.obs_dim), jnp.float32)
-    mask = jax.ShapeDtypeStruct((*lead, env.num_actions), jnp.bool_)
+    mask = jax.ShapeDtypeStruct((*lead, space.mask_size), jnp.bool_)
     key = jax.ShapeDtypeStruct((2,), jnp.uint32)
     inputs = (obs, mask)
     if recurrent:
@@ -154,7 +172,8 @@ def export_actor(
         "env_kwargs": dict(config.env_kwargs),
         "algo": config.algo,
         "obs_dim": env.obs_dim,
-        "num_actions": env.num_actions,
+        "num_actions": space.n,  # 0 for continuous actions
+        "action_space": {"kind": space.kind, "n": space.n, "dim": space.dim},
         "num_agents": env.num_agents,
         "platforms": list(platforms),
         "memory": config.memory,
@@ -170,6 +189,13 @@ def export_actor(
         "jax": jax.__version__,
         "run": os.path.abspath(run_dir),
     }
+    if not space.discrete:  # the signatures' outputs are action vectors
+        meta["functions"] = {
+            k: v.replace("int32[n, num_agents]", "f32[n, num_agents, action_dim]").replace(
+                "int32[n]", "f32[n, action_dim]"
+            )
+            for k, v in meta["functions"].items()
+        }
     os.makedirs(out, exist_ok=True)
     for name, blob in blobs.items():
         logger.write_atomic(os.path.join(out, name), blob)

@@ -8,13 +8,15 @@ The MA-POCA critic (Cohen et al. 2022, Sec. 4; ML-Agents ``poca``) shares one
 body and one head between the value of the group and every agent's baseline::
 
     g(o)    = swish(W_g o)                         observation encoder
-    f(o, a) = swish(W_f [o, onehot(a)])            observation-action encoder
+    f(o, a) = swish(W_f [o, e(a)])                 observation-action encoder
     V(s)    = head(MLP(pool(RSA({g(o^i) : i active}))), c)
     b^j(s)  = head(MLP(pool(RSA({g(o^j)} + {f(o^i, a^i) : i != j, i active}))), c)
 
 with ``RSA`` a residual self-attention block, ``pool`` the masked mean over the
 set and ``c = 2 n / N - 1`` the number ``n`` of live agents normalised by the
-critic's ``max_agents`` ``N``.
+critic's ``max_agents`` ``N``, and ``e(a)`` the action as the critic reads it:
+``onehot(a)`` for a discrete action, ``clip(a, -1, 1)`` (what the world applied)
+for a continuous one.
 """
 
 from __future__ import annotations
@@ -175,20 +177,29 @@ class MLP(nn.Module):
 class Actor(nn.Module):
     """Decentralised policy on an agent's own observation (parameters shared).
 
-    ``obs [..., D]``, ``action_mask [..., U]`` -> logits ``[..., U]`` in which
-    unavailable actions have logit ``MASKED_LOGIT`` (``masked_logits``: with no
-    available action, action 0). ``init_scheme``: one of ``INITS``."""
+    Discrete: ``obs [..., D]``, ``action_mask [..., U]`` -> logits ``[..., U]`` in
+    which unavailable actions have logit ``MASKED_LOGIT`` (``masked_logits``: with
+    no available action, action 0). Continuous (``continuous``, ``num_actions``
+    the action's size ``d``): a diagonal Gaussian, ``[..., 2 d]`` holding the mean
+    (a linear head on the MLP) then the log standard deviation, one learned
+    parameter per action dimension shared by every state (initially 0: sigma 1),
+    as ML-Agents' default Gaussian; the mask is unused
+    (:mod:`mapoca_jax.distributions` reads both). ``init_scheme``: one of ``INITS``."""
 
     num_actions: int
     hidden: int = 64
     layers: int = 2
     init_scheme: str = "default"
+    continuous: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
         x = MLP([self.hidden] * self.layers, layer_init(self.init_scheme, "body"))(obs)
-        logits = Dense(self.num_actions, kernel_init=layer_init(self.init_scheme, "policy"))(x)
-        return masked_logits(logits, action_mask)
+        out = Dense(self.num_actions, kernel_init=layer_init(self.init_scheme, "policy"))(x)
+        if self.continuous:
+            log_std = self.param("log_std", nn.initializers.zeros, (self.num_actions,))
+            return jnp.concatenate([out, jnp.broadcast_to(log_std, out.shape)], axis=-1)
+        return masked_logits(out, action_mask)
 
 
 # ``--no-share-actor``: one Actor per agent slot, its parameters stacked on a leading
@@ -323,10 +334,11 @@ class RecurrentActor(nn.Module):
     hidden: int = 64
     layers: int = 2
     init_scheme: str = "default"
+    continuous: bool = False
 
     def setup(self) -> None:
         self.memory = Memory(self.hidden, self.init_scheme)
-        self.head = Actor(self.num_actions, self.hidden, self.layers, self.init_scheme)
+        self.head = Actor(self.num_actions, self.hidden, self.layers, self.init_scheme, self.continuous)
 
     def __call__(
         self,
@@ -567,7 +579,8 @@ class ResidualSelfAttention(nn.Module):
 class POCACritic(nn.Module):
     """The MA-POCA critic: group value and per-agent counterfactual baselines.
 
-    ``obs [..., A, D]``, ``actions [..., A] int``, ``active [..., A] bool`` ->
+    ``obs [..., A, D]``, ``actions [..., A] int`` (or ``[..., A, d] float`` with
+    ``continuous``, ``num_actions = d``), ``active [..., A] bool`` ->
     ``(value [...], baseline [..., A])``; :meth:`value` gives the value alone (used
     to bootstrap from final observations). Entries of ``baseline`` for inactive
     agents are finite but meaningless.
@@ -586,6 +599,7 @@ class POCACritic(nn.Module):
     layers: int = 2
     heads: int = 4
     init_scheme: str = "default"
+    continuous: bool = False
 
     def setup(self) -> None:
         H = self.hidden
@@ -603,6 +617,12 @@ class POCACritic(nn.Module):
         features = jnp.concatenate([self.body(pooled), count], axis=-1)
         return self.head(features)[..., 0]
 
+    def action_input(self, actions: jax.Array, dtype: Any = jnp.float32) -> jax.Array:
+        """``e(a)``: a one-hot ``[..., A, U]``, or the clipped action ``[..., A, d]``."""
+        if self.continuous:
+            return jnp.clip(actions, -1.0, 1.0).astype(dtype)
+        return jax.nn.one_hot(actions, self.num_actions, dtype=dtype)
+
     def value(self, obs: jax.Array, active: jax.Array) -> jax.Array:
         g = nn.swish(self.obs_encoder(obs))
         return self._readout(self.attention(g, active), active)
@@ -610,8 +630,8 @@ class POCACritic(nn.Module):
     def __call__(self, obs: jax.Array, actions: jax.Array, active: jax.Array) -> tuple[jax.Array, jax.Array]:
         g = nn.swish(self.obs_encoder(obs))  # [..., A, H]
         A = obs.shape[-2]
-        onehot = jax.nn.one_hot(actions, self.num_actions, dtype=obs.dtype)
-        f = nn.swish(self.obs_action_encoder(jnp.concatenate([obs, onehot], axis=-1)))  # [..., A, H]
+        obs_action = jnp.concatenate([obs, self.action_input(actions, obs.dtype)], axis=-1)
+        f = nn.swish(self.obs_action_encoder(obs_action))  # [..., A, H]
         # Set j < A holds agent j by observation and every other agent by
         # observation-action; set A (the value's) every agent by observation.
         if A >= LEAVE_ONE_OUT_FROM:

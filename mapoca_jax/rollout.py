@@ -9,8 +9,9 @@ a scan of ``env.step`` vmapped over ``[num_envs]``) and by GIF recording
 because every state is rendered there).
 
 A ``Policy`` maps ``(key, obs [..., A, D], action_mask [..., A, U])`` to actions
-``[..., A]``: ``uniform_policy`` (uniform among the available actions) or
-``actor_policy`` (a trained actor, greedy or sampled). A policy with memory
+``[..., A]`` (``[..., A, d]`` for continuous ones): ``random_policy(space)``
+(uniform among the available actions, or over ``[-1, 1]^d``) or ``actor_policy``
+(a trained actor, greedy or sampled). A policy with memory
 (``--memory gru``) is a ``RecurrentPolicy``, which carries a state from step to
 step; evaluation and recording take either (``as_recurrent``).
 """
@@ -24,8 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mapoca_jax import envs
-from mapoca_jax.algos.losses import sample_categorical
+from mapoca_jax import distributions, envs
+from mapoca_jax.distributions import live_only
 from mapoca_jax.networks import RecurrentActor, masked_logits
 
 # policy(key, obs [..., A, D], action_mask [..., A, U]) -> actions [..., A]
@@ -38,6 +39,18 @@ def uniform_policy(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> ja
     """Uniformly random among each agent's available actions ``[..., A]`` (action 0
     for an agent with none: ``networks.masked_logits``)."""
     return jax.random.categorical(key, masked_logits(jnp.zeros(action_mask.shape), action_mask))
+
+
+def random_policy(space: envs.ActionSpace) -> Policy:
+    """The uniform policy of ``space``: ``uniform_policy`` for discrete actions,
+    uniform over ``[-1, 1]^d`` for continuous ones."""
+    if space.discrete:
+        return uniform_policy
+
+    def uniform_box(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
+        return jax.random.uniform(key, action_mask.shape[:-1] + space.shape, jnp.float32, -1.0, 1.0)
+
+    return uniform_box
 
 
 class RecurrentPolicy(NamedTuple):
@@ -60,8 +73,12 @@ def as_recurrent(policy: Policy | RecurrentPolicy) -> RecurrentPolicy:
     )
 
 
-def _choose(logits: jax.Array, key: jax.Array, greedy: bool) -> jax.Array:
-    return jnp.argmax(logits, -1) if greedy else sample_categorical(key, jax.nn.softmax(logits, -1))
+def distribution_of(actor: Any) -> distributions.ActionDistribution:
+    """The action distribution of a ``networks.Actor`` (or ``SlotActor``,
+    ``RecurrentActor``): categorical, or Gaussian for a ``continuous`` one."""
+    if actor.continuous:
+        return distributions.for_space(envs.ActionSpace("continuous", dim=actor.num_actions))
+    return distributions.for_space(envs.ActionSpace("discrete", n=actor.num_actions))
 
 
 def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy | RecurrentPolicy:
@@ -77,16 +94,21 @@ def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy | Recurr
             return actor.act(actor_params, key, obs, action_mask, active, greedy)[0], carry
 
         return RecurrentPolicy(initial=lambda batch: (), act=act_centralised)
+    dist = distribution_of(actor)
+
+    def choose(logits: jax.Array, key: jax.Array) -> jax.Array:
+        return dist.mode(logits) if greedy else dist.sample(key, logits)
+
     if isinstance(actor, RecurrentActor):
 
         def act(key, carry, obs, action_mask, start, active):
             carry, logits = actor.apply(actor_params, carry, obs, action_mask, start, active)
-            return _choose(logits, key, greedy), carry
+            return choose(logits, key), carry
 
         return RecurrentPolicy(initial=actor.initial, act=act)
 
     def policy(key: jax.Array, obs: jax.Array, action_mask: jax.Array) -> jax.Array:
-        return _choose(actor.apply(actor_params, obs, action_mask), key, greedy)
+        return choose(actor.apply(actor_params, obs, action_mask), key)
 
     return policy
 
@@ -94,9 +116,9 @@ def actor_policy(actor: Any, actor_params: Any, greedy: bool) -> Policy | Recurr
 def live_actions(
     policy: Policy, key: jax.Array, obs: jax.Array, action_mask: jax.Array, active: jax.Array
 ) -> jax.Array:
-    """``policy``'s actions ``[..., A]`` on the live slots (``active [..., A]``), 0 on
-    the empty ones (which the environment ignores)."""
-    return jnp.where(active, policy(key, obs, action_mask), 0)
+    """``policy``'s actions ``[..., A(, d)]`` on the live slots (``active [..., A]``),
+    0 on the empty ones (which the environment ignores)."""
+    return live_only(policy(key, obs, action_mask), active)
 
 
 def act_and_step(
@@ -114,18 +136,19 @@ def act_and_step(
     then ``step`` advances the environments with ``key_env``. Returns
     ``(env_state, ts, carry, actions [..., A])``."""
     action, carry = policy.act(key_act, carry, ts.obs, ts.action_mask, ts.spawned, ts.active)
-    action = jnp.where(ts.active, action, 0)
+    action = live_only(action, ts.active)
     env_state, ts = step(key_env, env_state, action)
     return env_state, ts, carry, action
 
 
 def first_episodes(
-    env: envs.Env, key: jax.Array, num_envs: int, policy: Policy | RecurrentPolicy = uniform_policy
+    env: envs.Env, key: jax.Array, num_envs: int, policy: Policy | RecurrentPolicy | None = None
 ) -> dict[str, np.ndarray]:
     """Team return, success and length of each environment's first episode ``[num_envs]``
     (and whether it ``finished`` within ``env.max_steps`` steps) under ``policy``
-    (a batched policy: obs ``[num_envs, A, D]``)."""
-    policy = as_recurrent(policy)
+    (a batched policy: obs ``[num_envs, A, D]``; the uniform ``random_policy`` of
+    the task's actions when None)."""
+    policy = as_recurrent(policy or random_policy(env.action_space))
     batched_step = jax.vmap(env.step)
 
     def step(k: jax.Array, state: Any, actions: jax.Array) -> tuple[Any, envs.TimeStep]:
@@ -166,10 +189,10 @@ def record(
     (at most ``max_frames`` steps, ``env.max_steps`` by default).
 
     ``policy(key, obs [A, D], action_mask [A, U]) -> actions [A]`` (or a
-    ``RecurrentPolicy``); uniform over available actions when None. Stepped from
+    ``RecurrentPolicy``); uniform (``random_policy``) when None. Stepped from
     the host (one jitted policy call and one jitted ``env.step_no_reset`` per
     step) so that every state is rendered."""
-    policy = as_recurrent(policy or uniform_policy)
+    policy = as_recurrent(policy or random_policy(env.action_space))
     act = RecurrentPolicy(policy.initial, jax.jit(policy.act))
     step = jax.jit(env.step_no_reset)
     key, k_reset = jax.random.split(key)

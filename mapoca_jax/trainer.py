@@ -32,17 +32,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from mapoca_jax import algos, envs
+from mapoca_jax import algos, distributions, envs
 from mapoca_jax.algos.base import Trajectory
 from mapoca_jax.algos.happo import next_factor
 from mapoca_jax.algos.hatrpo import trust_region_step
-from mapoca_jax.algos.losses import (
-    log_prob_and_entropy,
-    masked_mean,
-    normalize,
-    ppo_policy_loss,
-    sample_categorical,
-)
+from mapoca_jax.algos.losses import masked_mean, normalize, ppo_policy_loss
 from mapoca_jax.config import HParams, TrainConfig
 from mapoca_jax.networks import Actor, Memory, RecurrentActor, SlotActor, gru_scan
 from mapoca_jax.rollout import live_actions
@@ -58,7 +52,7 @@ class RunnerState:
     obs: jax.Array  # [B, A, D]
     active: jax.Array  # [B, A]
     spawned: jax.Array  # [B, A] the agents of obs that are new (TimeStep.spawned)
-    action_mask: jax.Array  # [B, A, U]
+    action_mask: jax.Array  # [B, A, U] (U = 1 for continuous actions)
     key: jax.Array
     episode_return: jax.Array  # [B] running team return of the current episodes
     episode_length: jax.Array  # [B]
@@ -140,11 +134,19 @@ def make_trainer(config: TrainConfig) -> Trainer:
     # instead of its observation (networks.Memory); the algorithms' critics are the
     # same networks on those features.
     recurrent = config.memory == "gru"
-    net = dict(hidden=config.hidden, layers=config.layers, init_scheme=config.init)
+    space = env.action_space
+    dist = distributions.for_space(space)  # categorical, or a diagonal Gaussian
+    net = dict(
+        num_actions=space.n or space.dim,
+        continuous=not space.discrete,
+        hidden=config.hidden,
+        layers=config.layers,
+        init_scheme=config.init,
+    )
     if recurrent:
-        actor = RecurrentActor(env.num_actions, **net)
+        actor = RecurrentActor(**net)
     else:  # shared, or one per slot (--no-share-actor)
-        actor = (Actor if config.share_actor else SlotActor)(env.num_actions, **net)
+        actor = (Actor if config.share_actor else SlotActor)(**net)
     critic_memory = Memory(config.hidden, config.init) if recurrent else None
     B, T, A = config.num_envs, config.num_steps, env.num_agents
     M = config.batch_size // config.num_minibatches
@@ -184,7 +186,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         key = as_key(key, config.prng_impl)
         k_actor, k_critic, k_env, key = jax.random.split(key, 4)
         env_state, ts = jax.vmap(env.reset)(jax.random.split(k_env, B))
-        no_actions = jnp.zeros((A,), jnp.int32)
+        no_actions = space.zeros((A,))
         if recurrent:
             first = (ts.obs[0], ts.spawned[0], ts.active[0])
             h = actor.initial((A,))
@@ -232,12 +234,12 @@ def make_trainer(config: TrainConfig) -> Trainer:
             action, logits = algo.act(rs.params["critic"], k_act, rs.obs, rs.action_mask, rs.active)
             policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U], each given the actions before
         else:
-            if not recurrent:
-                logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)  # [B, A, U]
-            policy = jax.nn.softmax(logits, axis=-1)  # [B, A, U]; 0 on unavailable actions
-            sample = lambda k, obs, mask: sample_categorical(k, policy)
+            if not recurrent:  # logits [B, A, U], or a Gaussian's [B, A, 2 d]
+                logits = actor.apply(rs.params["actor"], rs.obs, rs.action_mask)
+            policy = dist.probs(logits)  # [B, A, U]; 0 on unavailable actions
+            sample = lambda k, obs, mask: dist.sample(k, logits)
             action = live_actions(sample, k_act, rs.obs, rs.action_mask, rs.active)
-        log_prob, _ = log_prob_and_entropy(logits, action)
+        log_prob = dist.log_prob(logits, action)
         env_state, ts = env.step_batch(k_env, rs.env_state, action)
         transition = Trajectory(
             obs=rs.obs,
@@ -344,11 +346,11 @@ def make_trainer(config: TrainConfig) -> Trainer:
         """``L = L_clip + L_critic - ent_coef * H`` from the actor's ``logits`` on
         ``batch`` and the critic's loss on ``critic_batch`` (the same, or with its
         memory's features for observations)."""
-        log_prob, entropy = log_prob_and_entropy(logits, batch.action)
+        log_prob = dist.log_prob(logits, batch.action)
         policy_loss, clip_fraction = ppo_policy_loss(
             log_prob, batch.log_prob, advantage, batch.active, hp.clip_eps
         )
-        entropy = masked_mean(entropy, batch.active)
+        entropy = masked_mean(dist.entropy(logits), batch.active)
         critic_loss, critic_metrics = algo.critic_loss(params["critic"], critic_batch, targets, hp)
         total = policy_loss + critic_loss - hp.ent_coef * entropy
         metrics = {
@@ -419,7 +421,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
         take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)
         put = lambda tree, i, part: jax.tree.map(lambda x, p: x.at[i].set(p), tree, part)
         own_of = lambda actor_params, i: take(actor_params, i) if per_slot else actor_params
-        one_actor = Actor(env.num_actions, **net)  # the shared actor, or one slot's of SlotActor
+        one_actor = Actor(**net)  # the shared actor, or one slot's of SlotActor
 
         def slot_logits(own, b: Trajectory, i):
             """Slot ``i``'s logits ``[N, U]`` with its own parameters ``own`` (only its column)."""
@@ -431,25 +433,21 @@ def make_trainer(config: TrainConfig) -> Trainer:
             full = lambda own: put(actor_params, i, own) if per_slot else own
             logits_of = lambda own: slot_logits(own, batch, i)
             live = batch.active[:, i]
-            reference = jax.nn.log_softmax(jax.lax.stop_gradient(logits_of(start)))
+            reference = jax.lax.stop_gradient(logits_of(start))
 
             def surrogate(own):
-                log_prob, _ = log_prob_and_entropy(logits_of(own), batch.action[:, i])
+                log_prob = dist.log_prob(logits_of(own), batch.action[:, i])
                 ratio = jnp.exp(log_prob - batch.log_prob[:, i])
                 return masked_mean(ratio * factor * advantage[:, i], live)
 
-            def kl(own):
-                log_p = jax.nn.log_softmax(logits_of(own))
-                p_ref = jnp.exp(reference)
-                per_step = jnp.sum(jnp.where(p_ref > 0, p_ref * (reference - log_p), 0.0), axis=-1)
-                return masked_mean(per_step, live)
+            def kl(own):  # KL(pi_old || pi) of the slot's live steps
+                return masked_mean(dist.kl(reference, logits_of(own)), live)
 
             own, info = trust_region_step(surrogate, kl, start)
             own = jax.tree.map(lambda n, o: jnp.where(jnp.any(live), n, o), own, start)
-            _, entropy = log_prob_and_entropy(logits_of(own), batch.action[:, i])
             metrics = {
                 "policy_loss": -surrogate(own),
-                "entropy": masked_mean(entropy, live),
+                "entropy": masked_mean(dist.entropy(logits_of(own)), live),
                 "approx_kl": info["kl"],
                 "clip_fraction": jnp.zeros((), jnp.float32),  # nothing is clipped
             }
@@ -461,12 +459,12 @@ def make_trainer(config: TrainConfig) -> Trainer:
             def own_loss(own_params, mb):
                 mb_batch, _, mb_advantage, mb_factor = mb
                 logits = slot_logits(own_params, mb_batch, i)  # [M, U]
-                log_prob, entropy = log_prob_and_entropy(logits, mb_batch.action[:, i])
+                log_prob = dist.log_prob(logits, mb_batch.action[:, i])
                 live = mb_batch.active[:, i]
                 surrogate, clip_fraction = ppo_policy_loss(
                     log_prob, mb_batch.log_prob[:, i], mb_factor * mb_advantage[:, i], live, hp.clip_eps
                 )
-                entropy = masked_mean(entropy, live)
+                entropy = masked_mean(dist.entropy(logits), live)
                 metrics = {
                     "policy_loss": surrogate,
                     "entropy": entropy,
@@ -500,9 +498,7 @@ def make_trainer(config: TrainConfig) -> Trainer:
                 actor_params, metrics = trust_region_turn(actor_params, i, factor)
             else:
                 actor_params, actor_state, metrics = clipped_turn(actor_params, actor_state, i, factor)
-            log_prob, _ = log_prob_and_entropy(
-                slot_logits(own_of(actor_params, i), batch, i), batch.action[:, i]
-            )
+            log_prob = dist.log_prob(slot_logits(own_of(actor_params, i), batch, i), batch.action[:, i])
             factor = next_factor(factor, log_prob, batch.log_prob[:, i], batch.active[:, i])
             return (actor_params, actor_state, factor), metrics
 

@@ -10,6 +10,7 @@ import pytest
 
 from mapoca_jax import algos, config
 from mapoca_jax.algos import absorbing, base, coma, ippo, losses, mappo
+from mapoca_jax.envs import ActionSpace
 from mapoca_jax.networks import Actor, POCACritic, ValueMLP, absorbing_state
 from mapoca_jax.train import TrainConfig, make_train, make_trainer
 
@@ -23,6 +24,7 @@ def _algo(name):
 
     class FakeEnv:
         num_actions, num_agents = U, A
+        action_space = ActionSpace("discrete", n=U)
 
     return algos.make(name, FakeEnv, config)
 

@@ -15,7 +15,7 @@ from flax import struct
 
 from mapoca_jax import algos, envs
 from mapoca_jax.algos import base
-from mapoca_jax.envs import core, registry
+from mapoca_jax.envs import ActionSpace, core, registry
 
 # The package's own choices (what the README and the paper comparison name).
 TASKS = {"baton_pass", "dungeon_escape", "dungeon_escape_hard", "push_block", "simple_spread"}
@@ -153,14 +153,14 @@ def test_every_algorithm_module_registers_itself():
     modules = {m.name for m in pkgutil.iter_modules(algos.__path__)} - HELPERS
     makers = {base._REGISTRY[name][0].__module__ for name in algos.names()}
     assert makers == {f"mapoca_jax.algos.{m}" for m in modules}
-    env = SimpleNamespace(num_actions=3, num_agents=2)
+    env = SimpleNamespace(num_actions=3, num_agents=2, action_space=ActionSpace("discrete", n=3))
     for name in algos.names():
         assert algos.make(name, env, CONFIG).name == name
 
 
 def test_declared_metrics_are_the_keys_each_critic_loss_returns():
     A, D, U, M = 2, 4, 3, 5
-    env = SimpleNamespace(num_actions=U, num_agents=A)
+    env = SimpleNamespace(num_actions=U, num_agents=A, action_space=ActionSpace("discrete", n=U))
     batch = base.Trajectory(
         obs=jnp.zeros((M, A, D)),
         active=jnp.ones((M, A), bool),
@@ -190,7 +190,7 @@ def test_declared_metrics_are_the_keys_each_critic_loss_returns():
 
 
 def test_unknown_algorithms_are_one_line_value_errors():
-    env = SimpleNamespace(num_actions=3, num_agents=2)
+    env = SimpleNamespace(num_actions=3, num_agents=2, action_space=ActionSpace("discrete", n=3))
     for message in (
         _one_line_value_error(algos.make, "no_such_algo", env, CONFIG),
         _one_line_value_error(algos.metric_names, "no_such_algo"),
@@ -221,7 +221,9 @@ def _toy_algorithm(advantage_shape=None):
 def test_an_algorithm_registered_from_outside_the_package_is_offered(fresh_algo_registry):
     algos.register("toy", _toy_algorithm(), metrics=("toy_loss",))
     assert "toy" in algos.names()
-    algo = algos.make("toy", SimpleNamespace(num_actions=3, num_agents=2), CONFIG)
+    algo = algos.make(
+        "toy", SimpleNamespace(num_actions=3, num_agents=2, action_space=ActionSpace("discrete", n=3)), CONFIG
+    )
     assert algo.name == "toy"
     assert algos.metric_names("toy") == base.POLICY_METRICS + ("toy_loss",)
     traj = SimpleNamespace(active=jnp.ones((4, 2, 3), bool))
@@ -230,7 +232,9 @@ def test_an_algorithm_registered_from_outside_the_package_is_offered(fresh_algo_
 
 def test_the_advantage_shape_is_checked(fresh_algo_registry):
     algos.register("toy", _toy_algorithm(advantage_shape=(4, 2)), metrics=("toy_loss",))
-    algo = algos.make("toy", SimpleNamespace(num_actions=3, num_agents=2), CONFIG)
+    algo = algos.make(
+        "toy", SimpleNamespace(num_actions=3, num_agents=2, action_space=ActionSpace("discrete", n=3)), CONFIG
+    )
     with pytest.raises(AssertionError):
         algo.targets(SimpleNamespace(active=jnp.ones((4, 2, 3), bool)), None, {})
 

@@ -30,14 +30,15 @@ import jax.numpy as jnp
 
 from mapoca_jax.algos import losses, mapoca
 from mapoca_jax.algos.base import Algorithm, Trajectory, register
+from mapoca_jax.distributions import live_only
 from mapoca_jax.networks import absorbing_state
 
 
 def absorbing_inputs(obs, actions, active, spawned):
-    """``(obs [..., A, D], actions [..., A], active [..., A], spawned [..., A])`` ->
-    the critic's unmasked view ``(x [..., A, D + 2], actions with 0 in dead slots,
-    all-true mask)``."""
-    return absorbing_state(obs, active, spawned), jnp.where(active, actions, 0), jnp.ones_like(active)
+    """``(obs [..., A, D], actions [..., A(, d)], active [..., A], spawned [..., A])``
+    -> the critic's unmasked view ``(x [..., A, D + 2], actions with 0 in dead
+    slots, all-true mask)``."""
+    return absorbing_state(obs, active, spawned), live_only(actions, active), jnp.ones_like(active)
 
 
 def make(env, config) -> Algorithm:

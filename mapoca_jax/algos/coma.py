@@ -86,6 +86,11 @@ def counterfactual_baseline(q: jax.Array, policy: jax.Array) -> jax.Array:
 
 
 def make(env, config) -> Algorithm:
+    if not env.action_space.discrete:
+        raise ValueError(
+            f"--algo coma needs discrete actions (its baseline sums Q over every action), "
+            f"and {env.name} has {env.action_space}; use mapoca, mapoca_absorbing, mappo or ippo"
+        )
     hidden, layers, init = config.hidden, config.layers, config.init
     q_critic = COMACritic(num_actions=env.num_actions, hidden=hidden, layers=layers, init_scheme=init)
     v_critic = ValueMLP(hidden=hidden, layers=layers, init_scheme=init)

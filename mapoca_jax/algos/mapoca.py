@@ -40,8 +40,10 @@ METRICS = ("value_loss", "baseline_loss")
 
 def critic_of(env, config) -> POCACritic:
     """The POCA critic for ``env`` (its slots fix ``max_agents``) and ``config``."""
+    space = env.action_space
     return POCACritic(
-        num_actions=env.num_actions,
+        num_actions=space.n or space.dim,
+        continuous=not space.discrete,
         max_agents=env.num_agents,
         hidden=config.hidden,
         layers=config.layers,

@@ -33,6 +33,11 @@ from mapoca_jax.networks import MultiAgentTransformer, mat_act
 
 
 def make(env, config) -> Algorithm:
+    if not env.action_space.discrete:
+        raise ValueError(
+            f"--algo mat acts with discrete tokens and {env.name} has {env.action_space}; "
+            "use mapoca, mapoca_absorbing, mappo or ippo"
+        )
     net = MultiAgentTransformer(
         env.num_actions, hidden=config.hidden, layers=config.layers, heads=config.heads
     )
