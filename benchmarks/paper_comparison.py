@@ -68,8 +68,11 @@ BUDGETS = {
     "dungeon_escape_hard": 2_000_000,  # MA-POCA seed 0 was at 0.75 success after 1M, still rising
     "push_block": 2_000_000,
     "simple_spread": 100_000,
+    "simple_spread_continuous": 300_000,
     "dungeon_escape": 600_000,
 }
+# Tasks under a name of their own: (the environment, the flags it adds).
+TASKS = {"simple_spread_continuous": ("simple_spread", ["--env-kw", "action_type=continuous"])}
 # Memory variants of a run (``--variants``): the flags they add.
 VARIANTS = {
     "frame_stack3": ["--env-kw", "frame_stack=3"],
@@ -110,6 +113,7 @@ MEASURES = {
         lambda r: r["episode_return"] - 2 * 0.5 * r["landmark_distance_per_episode"],
     ),
 }
+MEASURES["simple_spread_continuous"] = MEASURES["simple_spread"]
 TAIL = 0.10
 DEFAULT_OUT = os.path.join("docs", "paper_comparison")
 DEFAULT_RUNS = os.path.join("runs", "paper_comparison")
@@ -160,7 +164,8 @@ def start_run(env: str, algo: str, seed: int, steps: int, runs: str, core: int |
         args = ["--resume", folder, "--total-steps", str(steps), *common]
     else:
         shutil.rmtree(folder, ignore_errors=True)  # a run killed before its first checkpoint
-        args = ["--env", env, "--algo", base, "--seed", str(seed), "--total-steps", str(steps)]
+        name, task_flags = TASKS.get(env, (env, []))
+        args = ["--env", name, *task_flags, "--algo", base, "--seed", str(seed), "--total-steps", str(steps)]
         args += [*VARIANTS.get(variant, []), "--out", folder, *common]
     command = [sys.executable, "-m", "mapoca_jax.train", *args]
     if core is not None and shutil.which("taskset"):
@@ -266,6 +271,7 @@ FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {
     "dungeon_escape_hard": ("success 0.008", "success 0.982"),
     "push_block": ("return -0.15", "return 9.36"),
     "simple_spread": ("team return -27.1", "none written"),
+    "simple_spread_continuous": ("team return -26.9", "none written"),
 }
 
 
@@ -452,7 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python benchmarks/paper_comparison.py", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=env_registry.names())
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=[*env_registry.names(), *TASKS])
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=algo_registry.names())
     parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1")
     parser.add_argument(
