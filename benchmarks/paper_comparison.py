@@ -483,7 +483,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(str(err))
     envs = list(dict.fromkeys(args.envs))
     algos = [a if v == "none" else f"{a}+{v}" for a in dict.fromkeys(args.algos) for v in args.variants]
-    shown_envs = list(dict.fromkeys([*ENVS, *envs]))
+    recorded_tasks = [t for t in TASKS if os.path.isdir(os.path.join(args.out, t))]
+    shown_envs = list(dict.fromkeys([*ENVS, *envs, *recorded_tasks]))
     shown_algos = shown(list(dict.fromkeys([*ALGOS, *args.algos])))
     os.makedirs(args.out, exist_ok=True)
 
