@@ -95,10 +95,10 @@ yaw, so that ``+x`` is where the ant faces, ``+z`` up; ``obs_dim = 32 + 5 (K-1)`
                                  slots i+1, i+2, ... (mod K)
     ====================  =====  ==============================================
 
-Physics backend (``backend``; default ``"mjx"``: MuJoCo's own solver, soft
-contacts, in JAX), chosen by measurement on this repository's shared 2-core CPU
-machine (jax 0.10.2, brax 0.14.2, mujoco 3.17; 3 ants; one decision = the
-backend's ``n_frames`` physics steps; a jitted ``lax.scan`` of 16 vmapped
+Physics backend (``backend``; default ``"positional"``, brax's position-based
+dynamics; ``"mjx"`` is MuJoCo's own solver in JAX), measured on this
+repository's shared 2-core CPU machine (jax 0.10.2, brax 0.14.2, mujoco 3.17;
+3 ants; one decision = the backend's ``n_frames`` physics steps; a jitted ``lax.scan`` of 16 vmapped
 ``env.step`` with random controls; compile includes lowering and the first
 call's extra time; the machine's load average was 4 to 8 throughout, so single
 figures vary by about 1.5x):
@@ -114,16 +114,24 @@ figures vary by about 1.5x):
     Timed in turn in one process at 64 envs (the fair comparison, same load):
     mjx 991 env-steps/s, positional 703 (mjx 1.4x faster); compiles 111 s and
     190 s there (compile times swing with the load: neither backend compiles
-    reliably faster). Generalized solves its contacts in joint space and is 5 to
-    17 times slower. So mjx, which brax itself recommends over its own,
-    unmaintained pipelines; ``backend="positional"`` remains (brax's ant's gear
-    200 and 10 frames of 0.005 s).
+    reliably faster). Generalized (brax's generalized-coordinates pipeline) is 5
+    to 17 times slower. mjx is the faster, but the task's rules are calibrated on
+    positional: under mjx random controls kill all three ants in every episode,
+    after 70 decisions on average (group return 0.00), against 0.67 deaths per
+    episode under positional (below), so the default is positional (brax's
+    ant's gear 200 and 10 frames of 0.005 s) until the death bounds are tuned for
+    mjx's contacts.
+
+Speed (``benchmarks/env_throughput.py --envs ant_push``, measured with mjx as
+the backend, on this machine; positional is about 1.4x slower, above):
+0.3 k env-steps/s for 1 env, 0.9 k for 64 vmapped envs (compiles 72 s and
+103 s); at 1024 envs the run had not finished after 17 minutes.
 
 Info (per step): ``success``, ``deaths`` (ants that died at this step),
 ``box_distance`` (the box's distance to the goal centre, m).
 
 Parameters (``envs.make("ant_push", **overrides)``): num_agents (3), max_steps
-(300), backend ("mjx"; "positional" or "generalized"), box_mass_ratio (1.6),
+(300), backend ("positional"; "mjx" or "generalized"), box_mass_ratio (1.6),
 box_half (0.4), goal_distance (2.5), goal_radius (0.6), arena_half (5.0),
 spawn_jitter (0.3), progress_scale (2.0), success_bonus (5.0), ctrl_cost
 (0.002), min_height (0.3), max_height (1.0), min_up (0.2).
@@ -156,7 +164,7 @@ from flax import struct
 from mapoca_jax.envs import core
 from mapoca_jax.envs.registry import register
 
-BACKENDS = ("mjx", "positional", "generalized")
+BACKENDS = ("positional", "mjx", "generalized")
 INSTALL_HINT = "ant_push needs brax: pip install -e '.[brax]'"
 # brax's ant start pose: torso height, and the 8 joint angles in the model's joint order
 # (hip_1, ankle_1, hip_2, ankle_2, hip_3, ankle_3, hip_4, ankle_4).
@@ -176,7 +184,7 @@ BOX_TYPE, BOX_AFFINITY = 1, 2
 class AntPushParams:
     num_agents: int = 3
     max_steps: int = 300
-    backend: str = "mjx"
+    backend: str = "positional"
     box_mass_ratio: float = 1.6
     box_half: float = 0.4
     goal_distance: float = 2.5
