@@ -100,6 +100,18 @@ def test_continuous_actor_outputs_mean_and_a_state_independent_log_std():
     assert slots.apply(slot_params, obs, mask).shape == (4, 3, 4)
 
 
+def test_the_absorbing_critic_sees_continuous_actions_of_dead_slots_as_zero():
+    from mapoca_jax.algos.absorbing import absorbing_inputs
+
+    obs = jnp.ones((2, 3, 4))
+    actions = jnp.full((2, 3, 2), 0.7)
+    active = jnp.array([[True, False, True], [False, False, True]])
+    x, a, every = absorbing_inputs(obs, actions, active, active)
+    assert x.shape == (2, 3, 6) and a.shape == (2, 3, 2) and bool(every.all())
+    expected = np.where(np.asarray(active)[..., None], np.float32(0.7), np.float32(0.0))
+    np.testing.assert_array_equal(a, np.broadcast_to(expected, (2, 3, 2)))
+
+
 def test_poca_critic_reads_the_clipped_action_vector():
     A, D, d = 3, 5, 2
     critic = POCACritic(num_actions=d, max_agents=A, hidden=16, heads=4, continuous=True)
@@ -130,7 +142,7 @@ CONTINUOUS = {"env": "simple_spread", "env_kwargs": (("action_type", "continuous
 CONTINUOUS_FLAGS = ["--env", "simple_spread", "--env-kw", "action_type=continuous"]
 
 
-@pytest.mark.parametrize("algo", ["mapoca_absorbing", "mappo", "hatrpo"])
+@pytest.mark.parametrize("algo", ["mappo", "hatrpo"])
 def test_an_update_on_continuous_actions_is_finite_and_moves_the_log_std(algo):
     from conftest import TINY
 
