@@ -69,6 +69,7 @@ BUDGETS = {
     "push_block": 2_000_000,
     "simple_spread": 100_000,
     "simple_spread_continuous": 300_000,
+    "ant_push": 200_000,  # brax on a CPU: about 500 train env-steps/s
     "dungeon_escape": 600_000,
 }
 # Tasks under a name of their own: (the environment, the flags it adds).
@@ -458,7 +459,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="python benchmarks/paper_comparison.py", description=__doc__.splitlines()[0]
     )
-    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=[*env_registry.names(), *TASKS])
+    every_env = [*env_registry.names(), *env_registry.registry.optional_names(), *TASKS]
+    parser.add_argument("--envs", nargs="+", default=list(ENVS), choices=every_env)
     parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=algo_registry.names())
     parser.add_argument("--seeds", type=int, default=5, help="seeds per cell: 0 .. N-1")
     parser.add_argument(
@@ -478,12 +480,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.seeds < 1 or args.jobs < 1:
         parser.error("--seeds and --jobs must be at least 1")
     try:
-        budgets = _parse_steps(args.steps, env_registry.names())
+        budgets = _parse_steps(args.steps, every_env)
     except ValueError as err:
         parser.error(str(err))
     envs = list(dict.fromkeys(args.envs))
     algos = [a if v == "none" else f"{a}+{v}" for a in dict.fromkeys(args.algos) for v in args.variants]
-    recorded_tasks = [t for t in TASKS if os.path.isdir(os.path.join(args.out, t))]
+    extra = [*TASKS, *env_registry.registry.optional_names()]
+    recorded_tasks = [t for t in extra if os.path.isdir(os.path.join(args.out, t))]
     shown_envs = list(dict.fromkeys([*ENVS, *envs, *recorded_tasks]))
     shown_algos = shown(list(dict.fromkeys([*ALGOS, *args.algos])))
     os.makedirs(args.out, exist_ok=True)
