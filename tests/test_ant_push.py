@@ -30,13 +30,22 @@ def test_the_package_imports_no_brax_and_lists_the_task_as_optional():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-def test_without_brax_make_is_a_one_line_import_error(monkeypatch):
+def test_without_brax_make_is_a_one_line_import_error(monkeypatch, tmp_path, capsys):
     for name in ("brax", "brax.io", "brax.io.mjcf"):
         monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(ImportError) as info:
         envs.make("ant_push")
     message = str(info.value)
     assert "\n" not in message and "pip install -e '.[brax]'" in message
+    # and the command line says it in one line, exit 2, before writing anything
+    from mapoca_jax.train import main
+
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--env", "ant_push", "--out", str(out)])
+    assert exit_info.value.code == 2 and not out.exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "pip install -e '.[brax]'" in err[0], err
 
 
 def test_invalid_parameters_are_refused():

@@ -233,14 +233,19 @@ class AntPushState:
     time: jax.Array  # [] int32
 
 
+class MissingExtra(ImportError, ValueError):
+    """brax is not installed: an ImportError, and a ValueError, so that the command
+    lines report it as the one-line error of any invalid option (exit code 2)."""
+
+
 def _import_brax():
-    """The brax modules the task uses, or a one-line ImportError naming the extra."""
+    """The brax modules the task uses, or a one-line ``MissingExtra`` naming the extra."""
     try:
         from brax.io import mjcf
 
         return mjcf
     except ImportError as err:  # brax, or one of its own dependencies, is missing
-        raise ImportError(f"{INSTALL_HINT} ({err})".replace("\n", " ")) from None
+        raise MissingExtra(f"{INSTALL_HINT} ({err})".replace("\n", " ")) from None
 
 
 def ant_mjcf(params: AntPushParams, ant_mass: float | None = None) -> str:
