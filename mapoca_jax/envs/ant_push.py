@@ -151,9 +151,12 @@ one-line ImportError.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import importlib.resources
+import io
+import warnings
 import xml.etree.ElementTree as ET
 
 import jax
@@ -241,11 +244,28 @@ class MissingExtra(ImportError, ValueError):
 def _import_brax():
     """The brax modules the task uses, or a one-line ``MissingExtra`` naming the extra."""
     try:
-        from brax.io import mjcf
+        # brax's import prints that mujoco_warp (a GPU backend) is absent, and its
+        # loader warns that brax's own pipelines are unmaintained: neither is news
+        # to a user of this task, and both would come before any one-line error
+        with contextlib.redirect_stdout(io.StringIO()):
+            from brax.io import mjcf
 
-        return mjcf
+        return _QuietLoader(mjcf)
     except ImportError as err:  # brax, or one of its own dependencies, is missing
         raise MissingExtra(f"{INSTALL_HINT} ({err})".replace("\n", " ")) from None
+
+
+class _QuietLoader:
+    """``brax.io.mjcf`` with the warning of its ``loads`` about brax's unmaintained
+    pipelines silenced."""
+
+    def __init__(self, mjcf):
+        self.mjcf = mjcf
+
+    def loads(self, xml: str):
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message="Brax System, piplines", category=UserWarning)
+            return self.mjcf.loads(xml)
 
 
 def ant_mjcf(params: AntPushParams, ant_mass: float | None = None) -> str:
