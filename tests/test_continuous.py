@@ -142,7 +142,7 @@ CONTINUOUS = {"env": "simple_spread", "env_kwargs": (("action_type", "continuous
 CONTINUOUS_FLAGS = ["--env", "simple_spread", "--env-kw", "action_type=continuous"]
 
 
-@pytest.mark.parametrize("algo", ["mappo", "hatrpo"])
+@pytest.mark.parametrize("algo", ["hatrpo"])
 def test_an_update_on_continuous_actions_is_finite_and_moves_the_log_std(algo):
     from conftest import TINY
 

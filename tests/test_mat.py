@@ -61,15 +61,20 @@ def test_mat_in_the_trainer_acts_and_learns_through_the_same_pass():
     hp = config.hparams()
     state = jax.jit(trainer.init)(jax.random.key(0), hp)
     assert state.params["actor"] == {}
-    _, traj, _ = jax.jit(trainer.rollout)(state)
-    logits = trainer.algo.policy_logits(
-        state.params["critic"], traj.obs, traj.action_mask, traj.active, traj.action
-    )
-    log_prob, _ = log_prob_and_entropy(logits, traj.action)
+
+    @jax.jit
+    def rollout_replay_and_update(state):
+        # one program: the update's own rollout is the same computation as this one
+        _, traj, _ = trainer.rollout(state)
+        logits = trainer.algo.policy_logits(
+            state.params["critic"], traj.obs, traj.action_mask, traj.active, traj.action
+        )
+        return traj, log_prob_and_entropy(logits, traj.action)[0], trainer.update(state, hp)[1]
+
+    traj, log_prob, metrics = rollout_replay_and_update(state)
     live = np.asarray(traj.active)
     assert live.any() and not live.all()
     np.testing.assert_allclose(np.asarray(log_prob)[live], np.asarray(traj.log_prob)[live], atol=1e-4)
-    _, metrics = jax.jit(trainer.update)(state, hp)
     assert all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
 
 
