@@ -31,14 +31,26 @@ def test_the_factor_is_the_product_of_the_earlier_agents_ratios_with_dead_agents
         factor = next_factor(factor, new[i], old[i], live[i])
 
 
-def _one_update(config: TrainConfig, updates: int = 1):
+def _updates(config: TrainConfig, updates: int = 1, trajectories: bool = True):
+    """``updates`` updates from one init: ``(trainer, states [updates + 1], the
+    trajectory each update collected, each update's metrics)``, the trajectory
+    from the same compiled program as the update (whose own rollout it is; None
+    without ``trajectories``)."""
     trainer = make_trainer(config)
     hp = config.hparams()
     state = jax.jit(trainer.init)(jax.random.key(3), hp)
-    update = jax.jit(trainer.update)
-    states = [state]
+    update = jax.jit(lambda s: (trainer.update(s, hp), trainer.rollout(s)[1] if trajectories else None))
+    states, collected, metrics = [state], [], []
     for _ in range(updates):
-        states.append(update(states[-1], hp)[0])
+        (new, m), traj = update(states[-1])
+        states.append(new)
+        collected.append(traj)
+        metrics.append(m)
+    return trainer, states, collected, metrics
+
+
+def _one_update(config: TrainConfig, updates: int = 1):
+    trainer, states, _, _ = _updates(config, updates, trajectories=False)
     return trainer, states
 
 
@@ -59,15 +71,14 @@ def test_happo_turns_leave_the_slots_without_agents_alone():
     agent) and leave every slot that held no agent exactly as it was, Adam state
     included, however the random order placed it."""
     config = TrainConfig(env="baton_pass", algo="happo", share_actor=False, **TINY)
-    trainer, states = _one_update(config, updates=2)
-    rollout = jax.jit(trainer.rollout)
+    trainer, states, trajectories, metrics = _updates(config, updates=2)
     used = np.zeros(trainer.env.num_agents, bool)
-    for state in states[:2]:
-        used |= np.asarray(rollout(state)[1].active).any(axis=(0, 1))
+    for traj in trajectories:
+        used |= np.asarray(traj.active).any(axis=(0, 1))
     assert used[0] and not used.all(), used
-    _, metrics = jax.jit(trainer.update)(states[-1], config.hparams())
-    assert all(np.isfinite(float(v)) for v in jax.tree.leaves(metrics))
-    assert float(metrics["entropy"]) > 0.0
+    for m in metrics:
+        assert all(np.isfinite(float(v)) for v in jax.tree.leaves(m))
+        assert float(m["entropy"]) > 0.0
     first, last = states[0], states[-1]
     pairs = [(first.params["actor"], last.params["actor"])]
     pairs.append((first.opt_state["actor"].inner_state, last.opt_state["actor"].inner_state))
@@ -105,8 +116,7 @@ def test_hatrpo_turns_stay_within_the_kl_bound():
     from mapoca_jax.algos.hatrpo import MAX_KL
 
     config = TrainConfig(env="dungeon_escape", algo="hatrpo", share_actor=False, **TINY)
-    trainer, (before, after) = _one_update(config)
-    _, traj, _ = jax.jit(trainer.rollout)(before)
+    trainer, (before, after), (traj,), _ = _updates(config)
     obs, mask, live = traj.obs, traj.action_mask, traj.active
     log_p = lambda s: jax.nn.log_softmax(trainer.actor.apply(s.params["actor"], obs, mask))
     old, new = log_p(before), log_p(after)

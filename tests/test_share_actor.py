@@ -45,10 +45,10 @@ def test_an_update_moves_only_the_slots_that_held_an_agent(algo):
     trainer = make_trainer(config)
     hp = config.hparams()
     rs = jax.jit(trainer.init)(jax.random.key(1), hp)
-    _, traj, _ = jax.jit(trainer.rollout)(rs)  # the rollout the update will make
+    # the update and the rollout it makes, in one compiled program
+    new, traj = jax.jit(lambda s: (trainer.update(s, hp)[0], trainer.rollout(s)[1]))(rs)
     used = np.asarray(traj.active).any(axis=(0, 1))  # [A]
     assert used[0] and not used.all(), used  # both kinds of slot are there to compare
-    new, _ = jax.jit(trainer.update)(rs, hp)
     for before, after in zip(jax.tree.leaves(rs.params["actor"]), jax.tree.leaves(new.params["actor"])):
         assert before.shape[0] == trainer.env.num_agents
         moved = np.asarray(jnp.any(before != after, axis=tuple(range(1, before.ndim))))
