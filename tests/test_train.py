@@ -31,17 +31,22 @@ def test_rollout_critic_outputs_equal_the_critic_on_each_step(algo):
     the scan; that must give each step's outputs, in the right place."""
     trainer = make_trainer(TrainConfig(algo=algo, **TINY))
     state = trainer.init(jax.random.PRNGKey(5), trainer.config.hparams())
-    _, traj, _ = jax.jit(trainer.rollout)(state)
-    _, (steps, next_obs, policy, *_) = jax.lax.scan(trainer.rollout_step, state, None, length=16)
-    per_step = jax.jit(trainer.algo.rollout)
-    params = state.params["critic"]
-    for t in (0, 7, 15):
+    at = (0, 7, 15)
+
+    @jax.jit  # one program: the segment's critic, and the critic on steps t alone
+    def segment_and_steps(state):
+        _, traj, _ = trainer.rollout(state)
+        _, (steps, next_obs, policy, *_) = jax.lax.scan(trainer.rollout_step, state, None, length=16)
         current = (steps.obs, steps.action, steps.active, steps.spawned)
         inputs = (*current, next_obs, steps.next_active, steps.next_spawned, policy)
-        want = per_step(params, *(x[t] for x in inputs))
-        assert set(want) == set(traj.critic)
+        critic = lambda t: trainer.algo.rollout(state.params["critic"], *(x[t] for x in inputs))
+        return traj.critic, [critic(t) for t in at]
+
+    segment, per_step = segment_and_steps(state)
+    for t, want in zip(at, per_step, strict=True):
+        assert set(want) == set(segment)
         for key, value in want.items():
-            np.testing.assert_allclose(traj.critic[key][t], value, rtol=1e-5, atol=1e-5, err_msg=key)
+            np.testing.assert_allclose(segment[key][t], value, rtol=1e-5, atol=1e-5, err_msg=key)
 
 
 def test_rollout_records_which_agents_are_new():
