@@ -96,14 +96,14 @@ def _sets_both_ways(A, H=16, batch=6, qk_scale=1.0, seed=0):
 @pytest.mark.parametrize("A", [1, 5, 17])
 def test_leave_one_out_mixing_equals_the_per_set_einsum_with_its_gradients(A):
     per_set, loo, args, has_live = _sets_both_ways(A)
-    want, got = per_set(*args), loo(*args)
+    # A set without a live key is meaningless (callers pool it with the mask); leave it out.
+    w = jax.random.normal(jax.random.PRNGKey(1), (6, A + 1, A, 16)) * has_live[:, None, None, None]
+    grad = lambda f: jax.grad(lambda *a: jnp.sum(f(*a) * w), argnums=(0, 1, 2))
+    # both ways and their gradients in one compiled program
+    want, got, *grads = jax.jit(lambda *a: (per_set(*a), loo(*a), grad(per_set)(*a), grad(loo)(*a)))(*args)
     assert got.shape == (6, A + 1, A, 16)
     assert np.all(np.isfinite(got))  # the all-dead row too
     np.testing.assert_allclose(got[has_live], want[has_live], rtol=1e-5, atol=2e-6)
-    # A set without a live key is meaningless (callers pool it with the mask); leave it out.
-    w = jax.random.normal(jax.random.PRNGKey(1), want.shape) * has_live[:, None, None, None]
-    loss = lambda f: jax.jit(jax.grad(lambda *a: jnp.sum(f(*a) * w), argnums=(0, 1, 2)))
-    grads = [loss(f)(*args) for f in (per_set, loo)]
     leaves = [jax.tree.leaves(g) for g in grads]
     scale = max(float(np.abs(g).max()) for g in leaves[0])  # some leaves are 0 up to rounding
     for g_want, g_got in zip(*leaves, strict=True):
