@@ -189,14 +189,13 @@ def test_empty_sets_are_finite_with_finite_gradients(A):
     obs = jnp.zeros((2, A, D))
     actions = jnp.zeros((2, A), jnp.int32)
     active = jnp.zeros((2, A), bool)
-    v, b = jax.jit(critic.apply)(params, obs, actions, active)
-    assert np.all(np.isfinite(v)) and np.all(np.isfinite(b))
 
     def loss(p):
         v, b = critic.apply(p, obs, actions, active)
-        return jnp.sum(v) + jnp.sum(b)
+        return jnp.sum(v) + jnp.sum(b), (v, b)
 
-    grads = jax.jit(jax.grad(loss))(params)
+    grads, (v, b) = jax.jit(jax.grad(loss, has_aux=True))(params)  # outputs and gradients: one program
+    assert np.all(np.isfinite(v)) and np.all(np.isfinite(b))
     assert all(np.all(np.isfinite(g)) for g in jax.tree.leaves(grads))
     x = jnp.ones((3, A, 8))
     out = ResidualSelfAttention(8, 4).init_with_output(jax.random.PRNGKey(0), x, jnp.zeros((3, A), bool))[0]
