@@ -164,11 +164,6 @@ def for_space(space: ActionSpace) -> ActionDistribution:
     )
 
 
-def params_size(space: ActionSpace) -> int:
-    """``P``, the size of the actor's output for ``space``."""
-    return space.n if space.discrete else 2 * space.dim
-
-
 def live_only(actions: jax.Array, active: jax.Array) -> jax.Array:
     """``actions [..., A, *shape]`` with every inactive slot's (``active [..., A]``)
     set to zero (the no-op an empty slot holds)."""

@@ -14,7 +14,11 @@ from typing import TYPE_CHECKING
 import jax
 import jax.numpy as jnp
 
-from mapoca_jax.distributions import sample_categorical  # noqa: F401  (the categorical sampler, here too)
+from mapoca_jax.distributions import (  # noqa: F401  (the categorical sampler, here too)
+    categorical_entropy,
+    categorical_log_prob,
+    sample_categorical,
+)
 
 if TYPE_CHECKING:
     from mapoca_jax.algos.base import Trajectory
@@ -72,11 +76,9 @@ def normalize(x: jax.Array, mask: jax.Array, eps: float = 1e-8) -> jax.Array:
 
 
 def log_prob_and_entropy(logits: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Categorical ``log pi(a)`` and entropy from masked logits ``[..., U]``."""
-    log_p = jax.nn.log_softmax(logits, axis=-1)
-    chosen = jnp.take_along_axis(log_p, actions[..., None], axis=-1)[..., 0]
-    entropy = -jnp.sum(jnp.exp(log_p) * log_p, axis=-1)
-    return chosen, entropy
+    """Categorical ``log pi(a)`` and entropy from masked logits ``[..., U]``
+    (:mod:`mapoca_jax.distributions`' categorical functions)."""
+    return categorical_log_prob(logits, actions), categorical_entropy(logits)
 
 
 def ppo_policy_loss(
