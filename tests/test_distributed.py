@@ -172,7 +172,8 @@ json.dump({"one": one, "four": four, "continuous": continuous}, sys.stdout)
 
 
 def test_a_sweep_and_a_continuous_run_split_over_the_devices(tmp_path):
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    flags_4 = " ".join([os.environ.get("XLA_FLAGS", ""), "--xla_force_host_platform_device_count=4"])
+    env = {**os.environ, "XLA_FLAGS": flags_4.strip()}
     env["MAPOCA_JAX_COMPILE_CACHE"] = str(tmp_path)
     proc = subprocess.run(
         [sys.executable, "-c", SWEEP_ON_DEVICES], env=env, capture_output=True, text=True, timeout=600

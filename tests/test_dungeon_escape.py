@@ -77,20 +77,22 @@ def _fingerprint(env, n_envs: int = 32, n_steps: int = 150) -> tuple[str, float,
     return digest.hexdigest()[:16], float(np.sum(outs[2])), float(np.sum(outs[4]))
 
 
-@pytest.mark.parametrize(
-    "overrides, expected",
-    [
-        ({}, ("199aed2d4430dcd2", 4.0, 45.0)),
-        ({"num_chasers": 1}, ("b5e6a9743c248c76", 0.0, 40.0)),
-    ],
-)
-def test_easy_variant_unchanged(overrides, expected):
+def fingerprints(variants: list[dict]) -> list:
+    """``_fingerprint`` of each variant of the easy task (JSON in and out)."""
+    return [list(_fingerprint(envs.make("dungeon_escape", **overrides))) for overrides in variants]
+
+
+def test_easy_variant_unchanged():
     """The easy variant's episodes and observations are bitwise those of the version
     before the hard variant was rescaled: the expected checksums (and the 4 wins
     and 45 sacrifices they cover in the default) were computed by ``_fingerprint`` from that
-    version's module. A change to its rules, its random draws or its observation
-    changes them."""
-    assert _fingerprint(envs.make("dungeon_escape", **overrides)) == expected
+    version's module, compiled at XLA's default optimisation level (as here). A
+    change to its rules, its random draws or its observation changes them."""
+    from training_processes import at_default_optimisation
+
+    variants = [{}, {"num_chasers": 1}]
+    expected = [["199aed2d4430dcd2", 4.0, 45.0], ["b5e6a9743c248c76", 0.0, 40.0]]
+    assert at_default_optimisation("test_dungeon_escape", "fingerprints", variants) == expected
 
 
 # -- the hard variant ----------------------------------------------------------------

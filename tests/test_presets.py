@@ -235,11 +235,9 @@ def test_mlagents_attention_and_encoder_std_is_sqrt_of_0125_over_h():
         assert abs(float(jnp.std(w)) / (std / H**0.5) - 1) < 0.03
 
 
-def test_default_init_is_unchanged():
-    """The parameters at init of the default networks, as sha256 of their msgpack
-    bytes. The checksums were computed with the networks of commit 225379c (before
-    ``init_scheme`` existed: ``git show 225379c:mapoca_jax/networks.py``), jax 0.10.2 and flax 0.12.8 on
-    CPU, by this very code."""
+def default_init_digests() -> dict:
+    """sha256 of the msgpack bytes of the default networks' parameters at init,
+    and of the trainer's own (actor and MA-POCA critic)."""
     A, D, U = 3, 25, 5
     obs, mask = jnp.zeros((A, D)), jnp.ones((A, U), bool)
     actions, active = jnp.zeros((A,), jnp.int32), jnp.ones((A,), bool)
@@ -251,16 +249,21 @@ def test_default_init_is_unchanged():
         ),
         "value": ValueMLP(hidden=64, layers=2).init(k[2], obs),
     }
-    digest = {n: hashlib.sha256(serialization.to_bytes(p)).hexdigest() for n, p in params.items()}
-    assert digest == {
+    config = TrainConfig(num_envs=2, num_steps=8, num_minibatches=1)
+    params["trainer"] = make_trainer(config).init(jax.random.PRNGKey(0), config.hparams()).params
+    return {n: hashlib.sha256(serialization.to_bytes(p)).hexdigest() for n, p in params.items()}
+
+
+def test_default_init_is_unchanged():
+    """The parameters at init of the default networks, as sha256 of their msgpack
+    bytes. The checksums were computed with the networks of commit 225379c (before
+    ``init_scheme`` existed: ``git show 225379c:mapoca_jax/networks.py``), jax 0.10.2 and flax 0.12.8 on
+    CPU, at XLA's default optimisation level (as here), by this very code."""
+    from training_processes import at_default_optimisation
+
+    assert at_default_optimisation("test_presets", "default_init_digests") == {
         "actor": "8391f01b970e8a3e9ac034bb720f2c3fd974e2fa936125239216268b8c8f828a",
         "poca": "e68d46a80dec3fc62001bd557eab8a911714e27bb00bc07dbc92d1fd6104c442",
         "value": "431272eec34e98aa4c49ddce93f1bf65c6119170c48d4ac5c7ae30134dbcac43",
+        "trainer": "974cf819d42c3ffde3e1b9f03e77f94774e8eed37368be73717a2813e6a0e921",
     }
-    # the trainer's own default parameters (actor and MA-POCA critic), same commit
-    config = TrainConfig(num_envs=2, num_steps=8, num_minibatches=1)
-    trainer_params = make_trainer(config).init(jax.random.PRNGKey(0), config.hparams()).params
-    assert (
-        hashlib.sha256(serialization.to_bytes(trainer_params)).hexdigest()
-        == "974cf819d42c3ffde3e1b9f03e77f94774e8eed37368be73717a2813e6a0e921"
-    )

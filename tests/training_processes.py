@@ -1,6 +1,8 @@
 """Shared by the tests that train: flags from a dict, a ``python -m
-mapoca_jax.train`` child process, and the check of a one-line refusal."""
+mapoca_jax.train`` child process, the check of a one-line refusal, and a call at
+XLA's default optimisation level."""
 
+import json
 import os
 import subprocess
 import sys
@@ -18,7 +20,8 @@ def train_process(
     and, if given, ``devices`` forced CPU devices."""
     env = {**os.environ, "MAPOCA_JAX_COMPILE_CACHE": cache}
     if devices is not None:
-        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+        flag = f"--xla_force_host_platform_device_count={devices}"
+        env["XLA_FLAGS"] = " ".join([env.get("XLA_FLAGS", ""), flag]).strip()
     return subprocess.Popen(
         [sys.executable, "-m", module, "--quiet", *args],
         env=env,
@@ -42,3 +45,22 @@ def train_fails_with(capsys, argv: list[str], message: str, code: int = 2) -> st
     assert message in err, err
     assert err.count("\n") == 1 and "Traceback" not in err
     return err
+
+
+def at_default_optimisation(module: str, function: str, *args):
+    """``module.function(*args)`` (a module of the tests folder; JSON arguments and
+    result) in a fresh process that compiles at XLA's default optimisation level,
+    not the tests' level 0 (``conftest.py``): for results pinned bitwise."""
+    env = {**os.environ, "MAPOCA_JAX_TEST_XLA_DEFAULT": "1"}
+    level = "--xla_backend_optimization_level"
+    env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(level))
+    here = os.path.dirname(os.path.abspath(__file__))
+    code = (
+        f"import json, sys; sys.path.insert(0, {here!r}); import {module} as m; "
+        f"print(json.dumps(m.{function}(*json.loads(sys.argv[1]))))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, json.dumps(args)], env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout.strip().splitlines()[-1])
