@@ -94,12 +94,27 @@ def _checked_grid(
     return single
 
 
-def _vmapped(trainer: Any, devices: int) -> tuple[Any, Any]:
-    """The trainer's ``init`` and ``update`` vmapped over members and jitted, the
-    member axis of every array split over ``devices`` devices (unless 1)."""
+def _one_member(f: Callable) -> Callable:
+    """``f`` on a member axis of length 1 without ``vmap``: the axis is taken off
+    the arguments and put back on the results."""
+
+    def on_one(*args):
+        out = f(*jax.tree.map(lambda x: x[0], args))
+        return jax.tree.map(lambda x: x[None], out)
+
+    return on_one
+
+
+def _vmapped(trainer: Any, devices: int, width: int) -> tuple[Any, Any]:
+    """The trainer's ``init`` and ``update`` vmapped over ``width`` members and
+    jitted, the member axis of every array split over ``devices`` devices (unless
+    1). A group of one member runs the unvmapped program on a member axis of
+    length 1: XLA's CPU backend ran MA-POCA's update vmapped at width 1 about 1.3x
+    slower than the same update unvmapped (benchmarks/README.md)."""
     mesh = distributed.make_mesh(devices)
     if mesh is None:
-        return jax.jit(jax.vmap(trainer.init)), jax.jit(jax.vmap(trainer.update))
+        batched = _one_member if width == 1 else jax.vmap
+        return jax.jit(batched(trainer.init)), jax.jit(batched(trainer.update))
     members_split = NamedSharding(mesh, PartitionSpec("data"))
     init = jax.jit(jax.vmap(trainer.init), in_shardings=members_split, out_shardings=members_split)
     update = jax.jit(jax.vmap(trainer.update), in_shardings=members_split, out_shardings=members_split)
@@ -125,6 +140,8 @@ def train_grid(
     ``--seed seeds[s]`` with the same hyperparameters up to float reassociation
     under ``vmap``; the default ``unsafe_rbg`` draws other (equally valid) random
     bits under ``vmap``, so there a member is a different sample of the same run.
+    A group of one member (a grid of one, or ``batch=1``) runs unvmapped: its
+    updates are bitwise the single run's, with either generator.
 
     ``batch=N`` trains the members in groups of at most ``N``, one group after
     another, all with one compiled program of width ``N`` (the last group is
@@ -167,7 +184,7 @@ def train_grid(
     log_every = log_every or config.log_every
     total_updates = len(groups) * config.num_updates
 
-    init, vmapped_update = _vmapped(trainer, config.devices)
+    init, vmapped_update = _vmapped(trainer, config.devices, width)
     stores = [GroupStore(folder, config.algo, g, single) if folder else None for g in range(len(groups))]
     already = [store.updates_done() if store else 0 for store in stores]
     if on_start is not None:

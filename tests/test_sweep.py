@@ -20,7 +20,7 @@ from mapoca_jax.config import TrainConfig
 from mapoca_jax.logger import TIMING_KEYS, summarize
 from mapoca_jax.stats import t_interval
 from mapoca_jax.sweep import hparams_of, main, train_grid
-from mapoca_jax.trainer import make_train
+from mapoca_jax.trainer import make_train, make_trainer
 
 TINY = TINY_GRID
 CONFIG = TrainConfig(algo="ippo", prng_impl="threefry2x32", log_every=3, **TINY)
@@ -98,6 +98,20 @@ def test_a_member_matches_the_single_run_with_threefry(grid):
         np.testing.assert_allclose(
             column(rows[m], key), column(single, key), rtol=1e-4, atol=1e-6, err_msg=key
         )
+
+
+def test_a_group_of_one_runs_the_unvmapped_update_bitwise():
+    # vmap at width 1 is slower on XLA's CPU backend and rounds differently; a
+    # group of one member runs the single run's update on a member axis of length 1.
+    trainer, hp = make_trainer(CONFIG), CONFIG.hparams()
+    init, update = sweep._vmapped(trainer, 1, 1)
+    keys, hps = jax.random.PRNGKey(3)[None], jax.tree.map(lambda x: x[None], hp)
+    member = update(init(keys, hps), hps)
+    single = jax.jit(trainer.update)(jax.jit(trainer.init)(keys[0], hp), hp)
+    raw = lambda x: jax.random.key_data(x) if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key) else x
+    for got, want in zip(jax.tree.leaves(member), jax.tree.leaves(single), strict=True):
+        assert got.shape == (1,) + want.shape
+        np.testing.assert_array_equal(raw(got)[0], raw(want))
 
 
 def test_batches_give_the_same_rows_as_one_group(grid):
