@@ -18,6 +18,13 @@ gradient and the Adam update). Per update::
 The update is then timed (median of ``--reps`` calls of ``--updates`` updates) and
 ``flops / time`` is compared with a 2048^3 f32 matmul under ``jax.jit``, timed
 before and after.
+
+    python benchmarks/flops.py --algos mapoca mappo --num-envs 64 256 1024 4096 --updates 1 --reps 2
+
+``--num-envs`` repeats the row for each batch of environments (``num_steps``
+stays the default 64, minibatches stay 4), and adds the compiled update's
+memory per env-step: XLA's ``memory_analysis()`` of the update, its arguments,
+outputs and temporaries, over the env-steps of one update.
 """
 
 from __future__ import annotations
@@ -40,6 +47,17 @@ def flops_of(compiled) -> float:
     if isinstance(cost, list):
         cost = cost[0]
     return float(cost.get("flops", 0.0))
+
+
+def memory_of(compiled) -> float:
+    """Bytes of a compiled program's arguments, outputs and temporaries (XLA's
+    ``memory_analysis``; aliased outputs are not counted twice)."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return float("nan")
+    return float(
+        m.argument_size_in_bytes + m.output_size_in_bytes - m.alias_size_in_bytes + m.temp_size_in_bytes
+    )
 
 
 def loop_bodies(config: TrainConfig):
@@ -69,6 +87,7 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="dungeon_escape")
     p.add_argument("--algos", nargs="+", default=["mapoca", "mappo", "ippo", "coma"])
     p.add_argument("--hidden", type=int, default=TrainConfig.hidden)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[TrainConfig.num_envs])
     p.add_argument("--updates", type=int, default=2)
     p.add_argument("--reps", type=int, default=3)
     p.add_argument("--out", help="also write the markdown table here")
@@ -76,9 +95,9 @@ def main(argv=None) -> int:
 
     peak_before = matmul_peak()
     rows = []
-    for algo in args.algos:
+    for algo, num_envs in ((a, n) for a in args.algos for n in args.num_envs):
         config = TrainConfig(
-            env=args.env, algo=algo, hidden=args.hidden, total_steps=TrainConfig.num_envs * 64
+            env=args.env, algo=algo, hidden=args.hidden, num_envs=num_envs, total_steps=num_envs * 64
         )
         runner = UpdateRunner(config)
         update_flops = flops_of(runner.update)
@@ -98,6 +117,8 @@ def main(argv=None) -> int:
         rows.append(
             (
                 algo,
+                num_envs,
+                memory_of(runner.update) / config.batch_size,
                 total / config.batch_size,
                 mb_flops / (config.batch_size // config.num_minibatches),
                 t,
@@ -112,14 +133,14 @@ def main(argv=None) -> int:
         f"`{args.env}`, hidden {args.hidden}, default TrainConfig otherwise; matmul peak "
         f"{peak / 1e9:.0f} GFLOP/s (before {peak_before / 1e9:.0f}, after {peak_after / 1e9:.0f})",
         "",
-        "| algo | MFLOP per env-step (update) | of which per minibatch pass | update (ms) | "
-        "achieved GFLOP/s | fraction of matmul peak |",
-        "|---|---:|---:|---:|---:|---:|",
+        "| algo | envs | MFLOP per env-step (update) | of which per minibatch pass | update (ms) | "
+        "train env-steps/s | memory per env-step (KiB) | achieved GFLOP/s | fraction of matmul peak |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for algo, per_step, per_mb_step, t, rate in rows:
+    for algo, num_envs, memory, per_step, per_mb_step, t, rate in rows:
         lines.append(
-            f"| {algo} | {per_step / 1e6:.3f} | {per_mb_step / 1e6:.3f} | {1e3 * t:.0f} | "
-            f"{rate / 1e9:.1f} | {100 * rate / peak:.1f}% |"
+            f"| {algo} | {num_envs} | {per_step / 1e6:.3f} | {per_mb_step / 1e6:.3f} | {1e3 * t:.0f} | "
+            f"{rate / per_step:,.0f} | {memory / 1024:.1f} | {rate / 1e9:.1f} | {100 * rate / peak:.1f}% |"
         )
     print("\n".join(lines))
     write_table(lines, args.out)
