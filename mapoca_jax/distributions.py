@@ -25,8 +25,10 @@ forms (a squashed Gaussian has neither and needs a sampled estimate, whose
 noise enters every update), (2) PPO's ratio of two Gaussian densities of the
 same ``u`` needs no log-det correction, whose ``log(1 - tanh(u)^2)`` loses all
 precision in float32 once ``|u|`` passes about 9, and (3) it is what ML-Agents'
-PPO and POCA do (their Gaussian is unsquashed by default and the action is
-clipped before it reaches the scene). Its cost: probability mass beyond the
+PPO and POCA do: their Gaussian is unsquashed by default and its sample is
+clipped to ``[-3, 3]`` and divided by 3 before it reaches the scene, which the
+actor reproduces by its scale (``networks.Actor``, ``ACTION_SCALE``: initially
+sigma 1/3 on the action's own scale). Its cost: probability mass beyond the
 bounds acts as the bound, so a policy can push its mean outside ``[-1, 1]``
 without changing what happens; the learned ``log_sigma`` is clamped to
 ``[LOG_STD_MIN, LOG_STD_MAX]`` so a deterministic or exploding policy cannot arise.

@@ -38,6 +38,9 @@ MASKED_SCORE = -1e6  # attention score of a masked key (ML-Agents' choice)
 # (ResidualSelfAttention.counterfactual_and_value); below it the O(A^3 H) einsum of
 # ResidualSelfAttention.sets is faster on CPU (the measured crossover: benchmarks/README.md).
 LEAVE_ONE_OUT_FROM = 16
+# A continuous actor's Gaussian is ML-Agents' over ACTION_SCALE times the action
+# (it clips its sample to [-3, 3] and divides by 3; see Actor).
+ACTION_SCALE = 3.0
 
 
 @jax.custom_vjp
@@ -182,9 +185,18 @@ class Actor(nn.Module):
     no available action, action 0). Continuous (``continuous``, ``num_actions``
     the action's size ``d``): a diagonal Gaussian, ``[..., 2 d]`` holding the mean
     (a linear head on the MLP) then the log standard deviation, one learned
-    parameter per action dimension shared by every state (initially 0: sigma 1),
-    as ML-Agents' default Gaussian; the mask is unused
-    (:mod:`mapoca_jax.distributions` reads both). ``init_scheme``: one of ``INITS``."""
+    parameter per action dimension shared by every state, as ML-Agents' default
+    Gaussian; the mask is unused (:mod:`mapoca_jax.distributions` reads both).
+    ``init_scheme``: one of ``INITS``.
+
+    The Gaussian is on ML-Agents' scale: ML-Agents samples ``u ~ N(m, s)`` and sends
+    ``clip(u, -3, 3) / 3`` to the scene (``ACTION_SCALE = 3``; its
+    ``AgentAction.to_action_tuple(clip=True)``). Written on the action's own scale,
+    that is ``x = u / 3 ~ N(m / 3, s / 3)`` clipped to ``[-1, 1]``, so the head's
+    output ``m`` is divided by 3 and the learned log-std ``log s`` (initially 0)
+    lowered by ``log 3``: initially sigma 1/3. The log-probabilities differ from
+    ML-Agents' by the constant ``d log 3``, so ratios, gradients and KLs are
+    ML-Agents'."""
 
     num_actions: int
     hidden: int = 64
@@ -198,7 +210,8 @@ class Actor(nn.Module):
         out = Dense(self.num_actions, kernel_init=layer_init(self.init_scheme, "policy"))(x)
         if self.continuous:
             log_std = self.param("log_std", nn.initializers.zeros, (self.num_actions,))
-            return jnp.concatenate([out, jnp.broadcast_to(log_std, out.shape)], axis=-1)
+            log_sigma = jnp.broadcast_to(log_std - np.log(ACTION_SCALE), out.shape)
+            return jnp.concatenate([out / ACTION_SCALE, log_sigma], axis=-1)
         return masked_logits(out, action_mask)
 
 

@@ -88,16 +88,48 @@ def test_continuous_actor_outputs_mean_and_a_state_independent_log_std():
     params = actor.init(jax.random.PRNGKey(1), obs, mask)
     out = actor.apply(params, obs, mask)
     assert out.shape == (4, 3, 4)
-    np.testing.assert_array_equal(out[..., 2:], 0.0)  # log sigma starts at 0 everywhere
+    # log sigma starts at -log 3 everywhere (ML-Agents' sigma 1 on three times the action)
+    np.testing.assert_allclose(out[..., 2:], -np.log(3.0), rtol=1e-6)
     shifted = jax.tree_util.tree_map_with_path(
         lambda path, x: x + 0.5 if "log_std" in jax.tree_util.keystr(path) else x, params
     )
-    np.testing.assert_allclose(actor.apply(shifted, obs, mask)[..., 2:], 0.5)
+    np.testing.assert_allclose(actor.apply(shifted, obs, mask)[..., 2:], 0.5 - np.log(3.0), rtol=1e-6)
     # one actor per slot: its own log sigma per slot
     slots = SlotActor(num_actions=2, hidden=8, continuous=True)
     slot_params = slots.init(jax.random.PRNGKey(2), obs, mask)
     assert slot_params["params"]["log_std"].shape == (3, 2)
     assert slots.apply(slot_params, obs, mask).shape == (4, 3, 4)
+
+
+def test_the_gaussian_is_ml_agents_sampled_on_three_times_the_action():
+    """ML-Agents draws ``u ~ N(m, s)`` from its head's output ``m`` and log-std
+    parameter ``log s`` and sends ``clip(u, -3, 3) / 3`` to the scene. The actor's
+    Gaussian over ``x = u / 3`` must give the same actions from the same noise, and
+    log-probabilities that differ by the constant ``d log 3`` in every state and for
+    every parameter (so PPO's ratios and every gradient are the same)."""
+    d = 2
+    actor = Actor(num_actions=d, hidden=8, continuous=True)
+    obs = jax.random.normal(jax.random.PRNGKey(0), (64, 6))
+    mask = jnp.ones((64, 1), bool)
+    params = actor.init(jax.random.PRNGKey(1), obs, mask)
+    params = jax.tree_util.tree_map_with_path(  # a learned, non-zero log-std and a larger mean
+        lambda path, x: x + 0.3 if "log_std" in jax.tree_util.keystr(path) else 40.0 * x, params
+    )
+    dist = distributions.for_space(ActionSpace(kind="continuous", dim=d))
+    out = actor.apply(params, obs, mask)
+    # ML-Agents' own parameters: the head's output m (the same layers read as a
+    # discrete actor's logits, every action available) and the parameter log s
+    head = {"params": {k: v for k, v in params["params"].items() if k != "log_std"}}
+    m = Actor(num_actions=d, hidden=8).apply(head, obs, jnp.ones((64, d), bool))
+    log_s = jnp.broadcast_to(params["params"]["log_std"], m.shape)
+    assert float(jnp.std(m)) > 0.5  # some means beyond the clipping, where it matters
+    noise = jax.random.normal(jax.random.PRNGKey(2), m.shape)
+    u = m + jnp.exp(log_s) * noise
+    ours = dist.sample(jax.random.PRNGKey(2), out)
+    np.testing.assert_allclose(jnp.clip(ours, -1, 1), jnp.clip(u, -3, 3) / 3, rtol=1e-5, atol=1e-6)
+    reference = -jnp.sum(0.5 * ((u - m) / jnp.exp(log_s)) ** 2 + log_s + 0.5 * np.log(2 * np.pi), -1)
+    np.testing.assert_allclose(dist.log_prob(out, ours) - reference, d * np.log(3.0), rtol=1e-4)
+    assert float(jnp.std(jnp.clip(ours, -1, 1))) < 1.0
 
 
 def test_the_absorbing_critic_sees_continuous_actions_of_dead_slots_as_zero():
@@ -156,8 +188,8 @@ def test_an_update_on_continuous_actions_is_finite_and_moves_the_log_std(algo):
     new, metrics = jax.jit(trainer.update)(state, hp)
     for k in ("loss", "policy_loss", "entropy", "approx_kl"):
         assert np.isfinite(float(metrics[k])), k
-    # a Gaussian over 2 numbers at sigma 1: entropy 2 (1/2 + log(2 pi)/2) at the start
-    assert abs(float(metrics["entropy"]) - 2 * (0.5 + 0.5 * np.log(2 * np.pi))) < 0.05
+    # a Gaussian over 2 numbers at sigma 1/3: entropy 2 (1/2 + log(2 pi)/2 - log 3) at the start
+    assert abs(float(metrics["entropy"]) - 2 * (0.5 + 0.5 * np.log(2 * np.pi) - np.log(3))) < 0.05
     log_std = lambda s: np.asarray(s.params["actor"]["params"]["log_std"])
     assert np.any(log_std(new) != log_std(state))
 
