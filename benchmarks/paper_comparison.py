@@ -70,7 +70,7 @@ BUDGETS = {
     "push_block": 2_000_000,
     "simple_spread": 100_000,
     "simple_spread_continuous": 300_000,
-    "ant_push": 200_000,  # brax on a CPU: about 500 train env-steps/s
+    "ant_push": 400_000,  # brax on a CPU: 550-650 train env-steps/s beside another run
     "dungeon_escape": 600_000,
 }
 # Tasks under a name of their own: (the environment, the flags it adds).

@@ -90,12 +90,29 @@ def test_shapes_and_the_slot_contract(world):
     assert ts.obs.shape == (K, env.obs_dim) and ts.action_mask.shape == (K, 1)
     assert bool(jnp.all(ts.active)) and bool(jnp.all(ts.action_mask[:, 0] == ts.active))
     key = jax.random.PRNGKey(1)
+    p = env.params
+    gap = (
+        lambda st: np.maximum(  # each torso's horizontal gap to the box's faces
+            np.linalg.norm(
+                np.asarray(st.physics.x.pos[env._torso, :2]) - np.asarray(st.physics.x.pos[env._box, :2]),
+                axis=-1,
+            )
+            - (p.box_half + ant_push.TORSO_RADIUS),
+            0.0,
+        )
+    )
     for _ in range(5):  # random controls (out of range too: core clips them)
         key, k = jax.random.split(key)
-        state, ts = step(k, state, jax.random.uniform(k, (K, 8), minval=-1.5, maxval=1.5))
+        actions = jax.random.uniform(k, (K, 8), minval=-1.5, maxval=1.5)
+        before = gap(state)
+        state, ts = step(k, state, actions)
         assert np.all(np.isfinite(np.asarray(ts.obs))) and np.isfinite(float(ts.group_reward))
         np.testing.assert_array_equal(np.asarray(ts.action_mask[:, 0]), np.asarray(ts.active))
-        assert np.all(np.asarray(ts.reward)[np.asarray(ts.active)] <= 0.0)  # control cost
+        # own reward: the approach to the box less the control cost of what was applied
+        cost = p.ctrl_cost * np.sum(np.clip(np.asarray(actions), -1, 1) ** 2, axis=-1)
+        expected = p.approach_scale * (before - gap(state)) - cost
+        assert float(ts.info["deaths"]) == 0.0
+        np.testing.assert_allclose(np.asarray(ts.reward), expected, rtol=1e-4, atol=1e-6)
     assert int(state.time) == 5
     frame = env.render(state)
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
@@ -110,6 +127,8 @@ def test_a_dead_ant_leaves_its_slot_for_good_and_is_parked(world):
     state, ts = step(jax.random.PRNGKey(0), state, actions)
     np.testing.assert_array_equal(np.asarray(ts.active), [False, True, True])
     assert float(ts.info["deaths"]) == 1.0 and not bool(ts.terminated)
+    # its last reward is of where it fell, not of the parking spot 20 m away
+    assert abs(float(ts.reward[0])) < 0.05
     assert np.all(np.asarray(ts.obs[0]) == 0.0) and not bool(ts.action_mask[0, 0])
     obs = np.asarray(ts.obs)  # its mates see zeros in its place (ant 1's second mate, ant 2's first)
     assert np.all(obs[1, 37:42] == 0.0) and np.all(obs[2, 32:37] == 0.0) and obs[1, 36] == 1.0

@@ -55,8 +55,16 @@ Rewards
     2 per metre: pushing the box from the start, 2.5 m from the goal centre, to
     the goal's rim is worth 3.8), plus ``success_bonus`` (5) at the decision that brings the box
     within ``goal_radius`` of the goal centre. Individual reward of each ant that
-    acted: ``-ctrl_cost * sum(a**2)`` (``ctrl_cost`` 0.002: at most -0.016 per
-    decision, -1.6 per episode for uniformly random controls).
+    acted: ``approach_scale * (g_before - g_after) - ctrl_cost * sum(a**2)``.
+    ``g = max(|torso - box| - r, 0)`` is the ant's horizontal gap to the box, ``r``
+    the box's half-size plus the torso's radius (0.65 m; the distance at which
+    the torso touches a face of the box), so an ant earns ``approach_scale`` (1)
+    per metre it closes on the box and nothing for staying against it: a shaping
+    term (over an episode it telescopes to the start gap less the last, 0.75 m
+    without jitter) without which a learner must find walking from the box's
+    rare reward alone.
+    ``ctrl_cost`` 0.002: at most -0.016 per decision, -1.6 per episode for
+    uniformly random controls.
 
 Episode end
     Terminates with ``success = 1`` when the box reaches the goal zone, or when
@@ -134,7 +142,7 @@ Parameters (``envs.make("ant_push", **overrides)``): num_agents (3), max_steps
 (300), backend ("positional"; "mjx" or "generalized"), box_mass_ratio (1.6),
 box_half (0.4), goal_distance (2.5), goal_radius (0.6), arena_half (5.0),
 spawn_jitter (0.3), progress_scale (2.0), success_bonus (5.0), ctrl_cost
-(0.002), min_height (0.3), max_height (1.0), min_up (0.2).
+(0.002), approach_scale (1.0), min_height (0.3), max_height (1.0), min_up (0.2).
 
 Reference figures (defaults, positional backend; first episode of each of 64
 vmapped envs): uniformly random controls return 0.42 (std 1.40) of group reward
@@ -175,6 +183,7 @@ START_HEIGHT = 0.55
 START_JOINTS = np.array([0.0, 1.0, 0.0, -1.0, 0.0, -1.0, 0.0, 1.0], np.float32)
 ANT_Q, ANT_QD = 15, 14  # one ant's share of q (free joint 7 + 8 hinges) and of qd (6 + 8)
 JOINT_VEL_SCALE = 0.1
+TORSO_RADIUS = 0.25  # brax's ant: the torso is a sphere of this radius
 # Collision bits (a pair collides when contype1 & conaffinity2 or contype2 & conaffinity1):
 # the floor (affinity 1) meets feet (type 1), torsos (type 3) and the box (type 1);
 # torsos (affinity 2) meet torsos and the box; feet and the box never meet.
@@ -197,6 +206,7 @@ class AntPushParams:
     progress_scale: float = 2.0
     success_bonus: float = 5.0
     ctrl_cost: float = 0.002
+    approach_scale: float = 1.0
     min_height: float = 0.3
     max_height: float = 1.0
     min_up: float = 0.2
@@ -224,7 +234,7 @@ class AntPushParams:
             f"need 0 <= min_height < {START_HEIGHT} < max_height, got {self.min_height}, {self.max_height}",
         )
         core.require(-1.0 <= self.min_up < 1.0, f"min_up must be in [-1, 1), got {self.min_up}")
-        for name in ("progress_scale", "success_bonus", "ctrl_cost"):
+        for name in ("progress_scale", "success_bonus", "ctrl_cost", "approach_scale"):
             value = getattr(self, name)
             core.require(value >= 0, f"{name} must be >= 0, got {value}")
 
@@ -468,6 +478,11 @@ class AntPush(core.Env):
             qd = jnp.concatenate([ant_qd.reshape(-1), qd[K * ANT_QD :]])
             return self._init(q, qd)
 
+        # each ant's approach to the box, measured before a dead ant is parked
+        reach = p.box_half + TORSO_RADIUS
+        gap_before = jnp.linalg.norm(s.physics.x.pos[self._torso, :2] - box_before, axis=-1)
+        gap_after = jnp.linalg.norm(pos[:, :2] - self._box_xy(physics), axis=-1)
+        approach = jnp.maximum(gap_before - reach, 0.0) - jnp.maximum(gap_after - reach, 0.0)
         physics = jax.lax.cond(jnp.any(died), park, lambda ph: ph, physics)
 
         goal = jnp.asarray(self.goal)
@@ -475,7 +490,8 @@ class AntPush(core.Env):
         after = jnp.linalg.norm(self._box_xy(physics) - goal)
         success = after <= p.goal_radius
         group = p.progress_scale * (before - after) + p.success_bonus * success
-        reward = jnp.where(s.alive, -p.ctrl_cost * jnp.sum(jnp.square(actions), axis=-1), 0.0)
+        own = p.approach_scale * approach - p.ctrl_cost * jnp.sum(jnp.square(actions), axis=-1)
+        reward = jnp.where(s.alive, own, 0.0)
         info = {
             "success": success.astype(jnp.float32),
             "deaths": jnp.sum(died).astype(jnp.float32),
