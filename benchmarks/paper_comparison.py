@@ -285,6 +285,7 @@ FLOOR_AND_CEILING: dict[str, tuple[str, str]] = {
     "push_block": ("return -0.15", "return 9.36"),
     "simple_spread": ("team return -27.1", "none written"),
     "simple_spread_continuous": ("team return -26.9", "none written"),
+    "ant_push": ("team return -7.65, success 0.016 (uniformly random controls, 64 episodes)", "none written"),
 }
 
 

@@ -5,7 +5,8 @@
 Each of ``--episodes`` vmapped environments plays its first complete episode
 with the run's actor, once with the most likely action of every agent
 ("greedy") and once with actions sampled from the policy ("sampled"). Returns
-are team returns (``group_reward + sum of individual rewards``); the interval
+are team returns (``group_reward + sum of individual rewards``), also given
+without the individual rewards ("group return"); the interval
 of a mean return is the Student-t one, as everywhere in the package, that of a
 success rate Wilson's score interval (both in ``mapoca_jax.stats``); the episodes
 are played by ``mapoca_jax.rollout.first_episodes``. The parameters come from ``RUN_DIR/params.msgpack``
@@ -65,7 +66,8 @@ def evaluate(
     trainer: Trainer, actor_params: Any, episodes: int = 100, seed: int = 0
 ) -> dict[str, dict[str, float]]:
     """Greedy and sampled evaluation of an actor (``load_actor(run_dir)``): mean
-    return with its 95% half-width, success rate with Wilson's interval, mean
+    return with its 95% half-width, the same of its group part (the group rewards
+    alone, without the individual ones), success rate with Wilson's interval, mean
     episode length."""
     report = {}
     for mode in ("greedy", "sampled"):
@@ -73,11 +75,14 @@ def evaluate(
         r = first_episodes(trainer.env, jax.random.PRNGKey(seed), episodes, policy)
         ret, low_ret, _ = t_interval(np.asarray(r["return"]).tolist())
         half = ret - low_ret
+        group, low_group, _ = t_interval(np.asarray(r["group_return"]).tolist())
         low, high = wilson_interval(float(r["success"].sum()), episodes)
         report[mode] = {
             "episodes": episodes,
             "return_mean": ret,
             "return_ci95": half,
+            "group_return_mean": group,
+            "group_return_ci95": group - low_group,
             "success_rate": float(r["success"].mean()),
             "success_low": low,
             "success_high": high,
@@ -109,11 +114,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         report = evaluate(trainer, actor_params, args.episodes, args.seed)
     except ValueError as err:
         parser.fail(err)
-    print(f"{'mode':8} {'return (95% CI)':>22} {'success (95% CI)':>24} {'length':>8}")
+    header = f"{'mode':8} {'return (95% CI)':>22} {'group return (95% CI)':>22} {'success (95% CI)':>24}"
+    print(f"{header} {'length':>8}")
     for mode, r in report.items():
         ret = f"{r['return_mean']:.3f} ± {r['return_ci95']:.3f}"
+        group = f"{r['group_return_mean']:.3f} ± {r['group_return_ci95']:.3f}"
         success = f"{r['success_rate']:.3f} [{r['success_low']:.3f}, {r['success_high']:.3f}]"
-        print(f"{mode:8} {ret:>22} {success:>24} {r['length_mean']:8.1f}")
+        print(f"{mode:8} {ret:>22} {group:>22} {success:>24} {r['length_mean']:8.1f}")
     if args.json_out:
         with open(args.json_out, "w") as f:
             json.dump(report, f, indent=2)

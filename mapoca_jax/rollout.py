@@ -144,8 +144,9 @@ def act_and_step(
 def first_episodes(
     env: envs.Env, key: jax.Array, num_envs: int, policy: Policy | RecurrentPolicy | None = None
 ) -> dict[str, np.ndarray]:
-    """Team return, success and length of each environment's first episode ``[num_envs]``
-    (and whether it ``finished`` within ``env.max_steps`` steps) under ``policy``
+    """Team return, its group part (``group_return``: the group rewards alone), success
+    and length of each environment's first episode ``[num_envs]`` (and whether it
+    ``finished`` within ``env.max_steps`` steps) under ``policy``
     (a batched policy: obs ``[num_envs, A, D]``; the uniform ``random_policy`` of
     the task's actions when None)."""
     policy = as_recurrent(policy or random_policy(env.action_space))
@@ -159,22 +160,29 @@ def first_episodes(
         state, ts = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
         zeros = jnp.zeros((num_envs,), jnp.float32)
         memory = policy.initial(ts.active.shape)
-        carry = (state, ts, memory, zeros, zeros, zeros, jnp.zeros((num_envs,), bool))
+        carry = (state, ts, memory, zeros, zeros, zeros, zeros, jnp.zeros((num_envs,), bool))
 
         def body(carry, k):
-            state, ts, memory, ret, success, length, finished = carry
+            state, ts, memory, ret, group, success, length, finished = carry
             ka, ks = jax.random.split(k)
             state, ts, memory, _ = act_and_step(policy, step, ka, ks, state, memory, ts)
             live = ~finished
             ret = ret + live * (ts.group_reward + ts.reward.sum(-1))
+            group = group + live * ts.group_reward
             success = success + live * ts.info.get("success", jnp.zeros_like(ret))
             length = length + live
-            return (state, ts, memory, ret, success, length, finished | ts.done), None
+            return (state, ts, memory, ret, group, success, length, finished | ts.done), None
 
-        (_, _, _, ret, success, length, finished), _ = jax.lax.scan(
+        (_, _, _, ret, group, success, length, finished), _ = jax.lax.scan(
             body, carry, jax.random.split(k_steps, env.max_steps)
         )
-        return {"return": ret, "success": success, "length": length, "finished": finished}
+        return {
+            "return": ret,
+            "group_return": group,
+            "success": success,
+            "length": length,
+            "finished": finished,
+        }
 
     return jax.device_get(jax.jit(run)(key))
 

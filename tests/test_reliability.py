@@ -241,6 +241,18 @@ def test_uniform_policy_first_episodes_match_the_random_success_rate():
     assert 0.004 < r["success"].mean() < 0.04  # measured 0.012 and 0.016 in two samples of 2048
 
 
+def test_first_episodes_keep_the_group_return_apart_from_the_individual_rewards():
+    """simple_spread's individual rewards (collisions) are 0 with one agent and
+    negative with several: the group part is the team return without them."""
+    alone = rollout.first_episodes(envs.make("simple_spread", num_agents=1), jax.random.PRNGKey(0), 64)
+    np.testing.assert_allclose(alone["group_return"], alone["return"], rtol=1e-6)
+    crowd = rollout.first_episodes(
+        envs.make("simple_spread", num_agents=6, num_landmarks=6), jax.random.PRNGKey(0), 64
+    )
+    individual = crowd["return"] - crowd["group_return"]
+    assert np.all(individual <= 1e-5) and individual.min() < -0.1
+
+
 def test_evaluate_reports_intervals_and_records_a_gif(finished_run, tmp_path, capsys):
     report_file, gif = tmp_path / "report.json", tmp_path / "episode.gif"
     argv = [str(finished_run), "--episodes", "16", "--json", str(report_file), "--gif", str(gif)]
@@ -259,6 +271,10 @@ def test_evaluate_reports_intervals_and_records_a_gif(finished_run, tmp_path, ca
         trainer.env, jax.random.PRNGKey(0), 16, rollout.actor_policy(trainer.actor, actor, greedy=True)
     )
     assert report["greedy"]["return_mean"] == pytest.approx(float(direct["return"].mean()))
+    group = float(direct["group_return"].mean())
+    assert report["greedy"]["group_return_mean"] == pytest.approx(group)
+    # Dungeon Escape's rewards are all the group's: the two returns agree
+    np.testing.assert_allclose(direct["group_return"], direct["return"], rtol=1e-6)
 
 
 @pytest.mark.parametrize(

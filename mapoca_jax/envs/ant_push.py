@@ -145,12 +145,14 @@ spawn_jitter (0.3), progress_scale (2.0), success_bonus (5.0), ctrl_cost
 (0.002), approach_scale (1.0), min_height (0.3), max_height (1.0), min_up (0.2).
 
 Reference figures (defaults, positional backend; first episode of each of 64
-vmapped envs): uniformly random controls return 0.42 (std 1.40) of group reward
-and -1.45 of control cost per ant, succeed in 1.6% of episodes (1 of 64), lose
-0.67 ants per episode (no episode lost all three) and last 299.4 decisions on
-average; zero controls (the ants stand still) return 0.00, lose no ant and never
-succeed. (No scripted walker is given: a hand-written ant gait that steers and
-pushes is beyond a reference policy.)
+vmapped envs, means with 95% intervals): uniformly random controls return 0.42
+± 0.35 of group reward, -1.24 of approach reward per ant (they drift away from
+the box) and -1.45 of control cost per ant, a team return of -7.65 ± 0.69;
+they succeed in 1.6% of episodes (1 of 64), lose 0.67 ants per episode (no
+episode lost all three) and last 299.4 decisions on average; zero controls (the
+ants stand still) return 0.00, lose no ant and never succeed. (No scripted
+walker is given: a hand-written ant gait that steers and pushes is beyond a
+reference policy.)
 
 Needs brax (``pip install -e '.[brax]'``): it is imported when the task is built,
 not when :mod:`mapoca_jax` is; without it ``envs.make("ant_push")`` raises a
