@@ -116,6 +116,7 @@ SUCCESS = {
     "dungeon_escape_hard": "escaped",
     "baton_pass": "20 foods",
     "push_block": "all blocks",
+    "ant_push": "box in the goal",
 }
 # Each task's own progress measure beside the return.
 MEASURES = {
