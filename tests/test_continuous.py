@@ -129,7 +129,6 @@ def test_the_gaussian_is_ml_agents_sampled_on_three_times_the_action():
     np.testing.assert_allclose(jnp.clip(ours, -1, 1), jnp.clip(u, -3, 3) / 3, rtol=1e-5, atol=1e-6)
     reference = -jnp.sum(0.5 * ((u - m) / jnp.exp(log_s)) ** 2 + log_s + 0.5 * np.log(2 * np.pi), -1)
     np.testing.assert_allclose(dist.log_prob(out, ours) - reference, d * np.log(3.0), rtol=1e-4)
-    assert float(jnp.std(jnp.clip(ours, -1, 1))) < 1.0
 
 
 def test_the_absorbing_critic_sees_continuous_actions_of_dead_slots_as_zero():

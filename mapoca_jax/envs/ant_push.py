@@ -481,15 +481,17 @@ class AntPush(core.Env):
             return self._init(q, qd)
 
         # each ant's approach to the box, measured before a dead ant is parked
+        # (parking moves ants only: box_after is the box's place either way)
+        box_after = self._box_xy(physics)
         reach = p.box_half + TORSO_RADIUS
         gap_before = jnp.linalg.norm(s.physics.x.pos[self._torso, :2] - box_before, axis=-1)
-        gap_after = jnp.linalg.norm(pos[:, :2] - self._box_xy(physics), axis=-1)
+        gap_after = jnp.linalg.norm(pos[:, :2] - box_after, axis=-1)
         approach = jnp.maximum(gap_before - reach, 0.0) - jnp.maximum(gap_after - reach, 0.0)
         physics = jax.lax.cond(jnp.any(died), park, lambda ph: ph, physics)
 
         goal = jnp.asarray(self.goal)
         before = jnp.linalg.norm(box_before - goal)
-        after = jnp.linalg.norm(self._box_xy(physics) - goal)
+        after = jnp.linalg.norm(box_after - goal)
         success = after <= p.goal_radius
         group = p.progress_scale * (before - after) + p.success_bonus * success
         own = p.approach_scale * approach - p.ctrl_cost * jnp.sum(jnp.square(actions), axis=-1)
