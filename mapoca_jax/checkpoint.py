@@ -25,6 +25,7 @@ import jax
 
 from mapoca_jax.config import ADDED_LATER, HPARAM_NAMES
 from mapoca_jax.logger import WriteError
+from mapoca_jax.networks import ACTION_SCALE
 
 # 2: the RunnerState holds ``spawned`` (the new agents of the current observations).
 FORMAT = 2
@@ -115,6 +116,7 @@ class Checkpointer:
             "update": step,
             "env_steps": step * config.batch_size,
             "config": config_dict(config),
+            "action_scale": ACTION_SCALE,
         }
         os.makedirs(self.directory, exist_ok=True)
         mngr = self._mngr()
@@ -169,6 +171,7 @@ class Checkpointer:
         if meta.get("format") != FORMAT or "config" not in meta:
             raise CheckpointError(f"checkpoint {where} is not a mapoca-jax checkpoint of format {FORMAT}")
         _check_config({**ADDED_LATER, **meta["config"]}, config_dict(config), where)
+        check_action_scale(meta, template, f"checkpoint {where}")
 
         abstract = jax.eval_shape(storable, template)
         try:
@@ -193,6 +196,27 @@ def _fields_added_later(state: Any) -> dict[str, Any]:
     return {
         name: getattr(state, name) for name in ADDED_STATE_FIELDS if not jax.tree.leaves(getattr(state, name))
     }
+
+
+def check_action_scale(meta: dict[str, Any], template: Any, where: str) -> None:
+    """Refuse a continuous actor saved for another ``networks.ACTION_SCALE``.
+
+    A continuous actor's parameters mean a Gaussian on ``ACTION_SCALE`` times the
+    action (``networks.Actor``). Checkpoints record the scale since it became
+    ML-Agents' 3; one that records none was written when it was 1, and the same
+    parameters would now act with a third of the mean and of the spread. Discrete
+    actors do not depend on it."""
+    paths = jax.tree_util.tree_flatten_with_path(template.params)[0]
+    if not any("log_std" in jax.tree_util.keystr(path) for path, _ in paths):
+        return
+    saved = meta.get("action_scale", 1.0)
+    if isinstance(saved, bool) or not isinstance(saved, int | float) or saved != ACTION_SCALE:
+        scale = f"{saved:g}" if isinstance(saved, int | float) else repr(saved)[:40]
+        raise CheckpointError(
+            f"{where} holds a continuous actor for a Gaussian on {scale} times the action, "
+            f"this version's is on {ACTION_SCALE:g} (ML-Agents' scale): its parameters would act "
+            "differently; train the run again"
+        )
 
 
 def _check_config(saved: dict[str, Any], current: dict[str, Any], where: str) -> None:

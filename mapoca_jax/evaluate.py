@@ -46,6 +46,9 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), config.hparams())
     path = os.path.join(run_dir, "params.msgpack")
     if os.path.exists(path):
+        summary = _final_summary(run_dir)
+        if summary is not None:
+            checkpoint.check_action_scale(summary, template, path)
         with open(path, "rb") as f:
             try:
                 params = serialization.from_bytes(template.params, f.read())
@@ -60,6 +63,17 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
         finally:
             ckpt.close()
     return trainer, jax.tree.map(jnp.asarray, trainer.policy_params(params))  # arrays, not numpy constants
+
+
+def _final_summary(run_dir: str) -> dict[str, Any] | None:
+    """``run_dir/summary.json``, written beside ``params.msgpack`` at a run's end,
+    or None where it is missing or unreadable (it then tells nothing about them)."""
+    try:
+        with open(os.path.join(run_dir, "summary.json")) as f:
+            summary = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return None
+    return summary if isinstance(summary, dict) else None
 
 
 def evaluate(

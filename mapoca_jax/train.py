@@ -218,6 +218,7 @@ def _finish(
         "devices": distributed.device_count(config.devices),
         "processes": jax.process_count(),
         "params_sha256": hashlib.sha256(params_bytes).hexdigest(),
+        "action_scale": checkpoint.ACTION_SCALE,  # what a continuous actor's parameters mean
     }
     if jax.process_count() > 1:
         print(

@@ -241,6 +241,53 @@ def test_a_continuous_run_trains_resumes_evaluates_renders_and_exports(tmp_path)
     np.testing.assert_allclose(act.call(obs, mask), np.clip(mean, -1, 1), rtol=1e-6)
 
 
+def test_a_continuous_actor_of_another_action_scale_is_refused(tmp_path, capsys):
+    """Runs written before the actor took ML-Agents' scale record none, in their
+    checkpoints or beside their final parameters (``summary.json``); their
+    continuous parameters would act with a third of the mean and spread, so
+    evaluating or resuming them is one line and exit code 2, and the run folder is
+    left as it was. Discrete actors do not depend on the scale."""
+    import json
+
+    from conftest import TINY
+    from training_processes import flags
+
+    from mapoca_jax import checkpoint
+    from mapoca_jax.evaluate import main as evaluate_main
+    from mapoca_jax.train import main as train_main
+
+    run = tmp_path / "run"
+    values = {**TINY, "total_steps": 256, "algo": "ippo"}
+    assert train_main([*flags(values), *CONTINUOUS_FLAGS, "--out", str(run), "--quiet"]) == 0
+    (meta_file,) = run.glob("checkpoints/*/meta/metadata")
+    summary_file = run / "summary.json"
+    for path in (meta_file, summary_file):
+        record = json.loads(path.read_text())
+        assert record["action_scale"] == 3.0
+        del record["action_scale"]  # as the runs before it wrote them
+        path.write_text(json.dumps(record))
+
+    def refused(argv, main, scale):
+        before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+        with pytest.raises(SystemExit) as exit_info:
+            main(argv)
+        assert exit_info.value.code == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert (
+            len(err) == 1 and f"on {scale} times the action" in err[0] and "train the run again" in err[0]
+        ), err
+        assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+
+    refused([str(run), "--episodes", "2"], evaluate_main, "1")  # the final parameters
+    refused(["--resume", str(run), "--total-steps", "512"], train_main, "1")  # the checkpoint
+    summary_file.write_text(json.dumps({**json.loads(summary_file.read_text()), "action_scale": [3]}))
+    refused([str(run), "--episodes", "2"], evaluate_main, "[3]")  # not a number: refused, not a traceback
+
+    actor = Actor(num_actions=5)
+    discrete = jax.eval_shape(lambda: actor.init(jax.random.key(0), jnp.zeros(4), jnp.ones(5, bool)))
+    checkpoint.check_action_scale({}, type("State", (), {"params": {"actor": discrete}}), "x")  # no error
+
+
 def test_a_vmapped_sweep_of_continuous_runs_repeats_a_seed_exactly():
     from conftest import TINY_GRID
 
