@@ -168,7 +168,11 @@ class Checkpointer:
                 meta = json.load(f)
         except (OSError, json.JSONDecodeError) as err:
             raise CheckpointError(f"checkpoint {where} is unreadable ({meta_file}: {err})") from None
-        if meta.get("format") != FORMAT or "config" not in meta:
+        if (
+            not isinstance(meta, dict)
+            or meta.get("format") != FORMAT
+            or not isinstance(meta.get("config"), dict)
+        ):
             raise CheckpointError(f"checkpoint {where} is not a mapoca-jax checkpoint of format {FORMAT}")
         _check_config({**ADDED_LATER, **meta["config"]}, config_dict(config), where)
         check_action_scale(meta, template, f"checkpoint {where}")

@@ -149,6 +149,9 @@ def test_resume_from_a_checkpoint_whose_metadata_is_garbage(finished_run, tmp_pa
     run = _copy(finished_run, tmp_path)
     (run / "checkpoints" / "16" / "meta" / "metadata").write_text("{not json")
     _fails_with(capsys, ["--resume", str(run)], "is unreadable")
+    for valid_json_but_not_metadata in ("[1]", '{"format": 2, "config": 7}'):
+        (run / "checkpoints" / "16" / "meta" / "metadata").write_text(valid_json_but_not_metadata)
+        _fails_with(capsys, ["--resume", str(run)], "is not a mapoca-jax checkpoint")
 
 
 @pytest.mark.parametrize(
