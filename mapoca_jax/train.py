@@ -34,6 +34,7 @@ from mapoca_jax import checkpoint, cli, distributed, logger, plot, stats
 from mapoca_jax.config import HPARAM_NAMES, TrainConfig, load_config
 from mapoca_jax.lock import LockError, RunLock
 from mapoca_jax.loop import RunStopped, run_updates
+from mapoca_jax.networks import ACTION_SCALE
 from mapoca_jax.trainer import RunnerState, Trainer, make_train, make_trainer
 
 __all__ = ["TrainConfig", "make_train", "run", "main", "build_parser", "RunStopped"]
@@ -218,7 +219,7 @@ def _finish(
         "devices": distributed.device_count(config.devices),
         "processes": jax.process_count(),
         "params_sha256": hashlib.sha256(params_bytes).hexdigest(),
-        "action_scale": checkpoint.ACTION_SCALE,  # what a continuous actor's parameters mean
+        "action_scale": ACTION_SCALE,  # what a continuous actor's parameters mean
     }
     if jax.process_count() > 1:
         print(
