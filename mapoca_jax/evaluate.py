@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from mapoca_jax import checkpoint, cli
+from mapoca_jax import checkpoint, cli, logger
 from mapoca_jax.config import check_seed, load_config
 from mapoca_jax.rollout import first_episodes, record
 from mapoca_jax.stats import t_interval, wilson_interval
@@ -46,7 +46,8 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
     template = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), config.hparams())
     path = os.path.join(run_dir, "params.msgpack")
     if os.path.exists(path):
-        summary = _final_summary(run_dir)
+        # summary.json is written beside the final parameters; without it, it tells nothing
+        summary = logger.read_json_object(os.path.join(run_dir, "summary.json"))
         if summary is not None:
             checkpoint.check_action_scale(summary, template, path)
         with open(path, "rb") as f:
@@ -63,17 +64,6 @@ def load_actor(run_dir: str) -> tuple[Trainer, Any]:
         finally:
             ckpt.close()
     return trainer, jax.tree.map(jnp.asarray, trainer.policy_params(params))  # arrays, not numpy constants
-
-
-def _final_summary(run_dir: str) -> dict[str, Any] | None:
-    """``run_dir/summary.json``, written beside ``params.msgpack`` at a run's end,
-    or None where it is missing or unreadable (it then tells nothing about them)."""
-    try:
-        with open(os.path.join(run_dir, "summary.json")) as f:
-            summary = json.load(f)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
-        return None
-    return summary if isinstance(summary, dict) else None
 
 
 def evaluate(

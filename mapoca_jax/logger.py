@@ -143,6 +143,18 @@ def write_atomic(path: str, data: bytes) -> None:
         os.replace(path + ".tmp", path)
 
 
+def read_json_object(path: str) -> dict[str, Any] | None:
+    """The JSON object in a run folder's file ``path`` (``summary.json``,
+    ``config.json``), or None where it is missing, unreadable or not an object:
+    for files that only inform, read as untrusted input."""
+    try:
+        with open(path) as f:
+            value = json.load(f)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
+        return None
+    return value if isinstance(value, dict) else None
+
+
 class MetricsError(ValueError):
     """A ``metrics.csv`` that a resumed run cannot continue (missing, or a row cut)."""
 

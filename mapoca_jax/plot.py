@@ -10,7 +10,6 @@ curve; a sweep folder gives one curve per algorithm and hyperparameter config.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 import sys
@@ -19,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from mapoca_jax import cli
+from mapoca_jax import cli, logger
 from mapoca_jax.config import HPARAM_NAMES, HPARAM_SHORT
 from mapoca_jax.stats import RATE_COLUMNS, clip_rate, mean_and_halfwidth
 from mapoca_jax.stats import smooth as smooth_curve
@@ -51,14 +50,6 @@ def read_metrics(run_dir: str) -> Curves:
     return {k: np.array([_as_float(r[k]) for r in rows]) for k in rows[0]}
 
 
-def _read_json(path: str) -> dict[str, Any]:
-    try:
-        with open(path) as f:
-            return json.load(f)
-    except (OSError, json.JSONDecodeError):
-        return {}
-
-
 def config_label(algo: str, values: dict[str, float], swept: Sequence[str]) -> str:
     """``"mapoca lr=0.0003 ent_coef=0.01"``: an algorithm and its swept values."""
     return " ".join([algo] + [f"{SHORT_NAMES.get(k, k)}={float(values[k]):g}" for k in swept])
@@ -67,7 +58,7 @@ def config_label(algo: str, values: dict[str, float], swept: Sequence[str]) -> s
 def read_sweep(sweep_dir: str) -> tuple[str, dict[str, list[Curves]]]:
     """(env, {config label: one ``Curves`` per seed}) from a sweep folder."""
     rows = _read_csv(os.path.join(sweep_dir, "sweep.csv"))
-    config = _read_json(os.path.join(sweep_dir, "config.json"))
+    config = logger.read_json_object(os.path.join(sweep_dir, "config.json")) or {}
     swept = config.get("swept")
     if swept is None:  # no config.json: the columns that vary
         swept = [k for k in HPARAM_COLUMNS if rows and k in rows[0] and len({r[k] for r in rows}) > 1]
@@ -120,7 +111,7 @@ def load_groups(paths: Sequence[str]) -> dict[str, list[Curves]]:
             loaded += [(env, label, runs) for label, runs in groups.items()]
         else:
             m = read_metrics(path)
-            cfg = _read_json(os.path.join(path, "config.json"))
+            cfg = logger.read_json_object(os.path.join(path, "config.json")) or {}
             if "algo" in cfg and "env" in cfg:
                 loaded.append((cfg["env"], f"{cfg['algo']} on {cfg['env']}", [m] if m else []))
             else:
